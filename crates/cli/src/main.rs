@@ -1,0 +1,84 @@
+//! `quovla`: inspect and print robot logs (MCAP, ROS1 bags, ROS2 bags), and — as the other
+//! crates land — convert them to training data and train QuoVLA policies.
+//!
+//! Exit codes: 0 success, 1 bad input (or validation findings), 2 usage errors.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod cat;
+mod inspect;
+mod timefmt;
+
+#[derive(Parser)]
+#[command(
+    name = "quovla",
+    version,
+    about = "Robot logs to VLA training data, and QuoVLA training"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Summarize a log: format, time range, topics with types, counts, rates and gaps.
+    Inspect {
+        /// An .mcap file, a ROS1 .bag, a ROS2 bag folder, or its .db3/.mcap file.
+        path: PathBuf,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print every message, decoded from the definitions embedded in the log, in log-time order.
+    Cat {
+        /// An .mcap file, a ROS1 .bag, a ROS2 bag folder, or its .db3/.mcap file.
+        path: PathBuf,
+        /// Only these topics (repeatable).
+        #[arg(long = "topic", value_name = "TOPIC")]
+        topics: Vec<String>,
+        /// One JSON object per line (`{"topic","type","log_time_ns","message"}`).
+        #[arg(long)]
+        json: bool,
+        /// Folders of .msg files, for bags that embed no definitions (ROS2 Foxy/Galactic).
+        #[arg(long = "msg-path", value_name = "DIR")]
+        msg_path: Vec<PathBuf>,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Inspect { path, json } => inspect::run(&path, json),
+        Command::Cat {
+            path,
+            topics,
+            json,
+            msg_path,
+        } => cat::run(&path, &topics, json, &msg_path),
+    };
+    match result {
+        Ok(code) => code,
+        Err(error) => {
+            if is_broken_pipe(&error) {
+                return ExitCode::SUCCESS;
+            }
+            let _ = std::io::stdout().flush();
+            eprintln!("error: {error:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+/// `quovla cat x | head` closes our stdout early; that is not an error.
+fn is_broken_pipe(error: &anyhow::Error) -> bool {
+    error.chain().any(|cause| {
+        cause
+            .downcast_ref::<std::io::Error>()
+            .is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}

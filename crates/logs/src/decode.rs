@@ -1,0 +1,132 @@
+//! Decoding payloads from the definitions the log embeds (or from `.msg` files on a
+//! `--msg-path` for bags that embed none), with one compiled schema per channel.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use quovla_rosmsg::{Dialect, MsgPath, Schema, Value, WireEncoding};
+
+use crate::{Channel, LogError, Message};
+
+/// Compiles each channel's definition once and decodes its messages.
+#[derive(Default)]
+pub struct Decoder {
+    msg_path: Option<MsgPath>,
+    schemas: HashMap<(u64, String), Result<Arc<Schema>, Arc<LogError>>>,
+}
+
+impl Decoder {
+    /// A decoder that uses only the definitions embedded in the log.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// A decoder that falls back to `.msg` files under `dirs` for types the log does not define.
+    pub fn with_msg_path(dirs: Vec<PathBuf>) -> Self {
+        Self {
+            msg_path: (!dirs.is_empty()).then(|| MsgPath::new(dirs)),
+            schemas: HashMap::new(),
+        }
+    }
+
+    /// The compiled schema of `channel` (cached; a failure is cached and repeated too).
+    pub fn schema(&mut self, channel: &Channel) -> Result<Arc<Schema>, LogError> {
+        let key = (channel.id, channel.topic.clone());
+        if let Some(cached) = self.schemas.get(&key) {
+            return cached.clone().map_err(|e| rewrap(&e));
+        }
+        let compiled = compile(channel, self.msg_path.as_ref())
+            .map(Arc::new)
+            .map_err(Arc::new);
+        self.schemas.insert(key, compiled.clone());
+        compiled.map_err(|e| rewrap(&e))
+    }
+
+    /// Decodes `message` into a value tree borrowing from its payload.
+    pub fn decode<'a>(&mut self, message: &'a Message) -> Result<Value<'a>, LogError> {
+        let channel = &message.channel;
+        let encoding =
+            WireEncoding::from_message_encoding(&channel.message_encoding).map_err(|source| {
+                LogError::Decode {
+                    topic: channel.topic.clone(),
+                    message_type: channel.message_type.clone(),
+                    log_time_ns: message.log_time_ns,
+                    source,
+                }
+            })?;
+        let schema = self.schema(channel)?;
+        schema
+            .decode(&message.data, encoding)
+            .map_err(|source| LogError::Decode {
+                topic: channel.topic.clone(),
+                message_type: channel.message_type.clone(),
+                log_time_ns: message.log_time_ns,
+                source,
+            })
+    }
+}
+
+/// Cached errors are shared; each caller gets its own copy of the message.
+fn rewrap(e: &Arc<LogError>) -> LogError {
+    match e.as_ref() {
+        LogError::Definition {
+            topic,
+            message_type,
+            source,
+        } => LogError::Definition {
+            topic: topic.clone(),
+            message_type: message_type.clone(),
+            source: source.clone(),
+        },
+        LogError::MissingDefinition {
+            topic,
+            message_type,
+        } => LogError::MissingDefinition {
+            topic: topic.clone(),
+            message_type: message_type.clone(),
+        },
+        other => LogError::Bag {
+            path: PathBuf::new(),
+            message: other.to_string(),
+        },
+    }
+}
+
+fn compile(channel: &Channel, msg_path: Option<&MsgPath>) -> Result<Schema, LogError> {
+    let definition_error = |source| LogError::Definition {
+        topic: channel.topic.clone(),
+        message_type: channel.message_type.clone(),
+        source: Arc::new(source),
+    };
+    let dialect_of_wire = if channel.message_encoding == "ros1" {
+        Dialect::Ros1
+    } else {
+        Dialect::Ros2
+    };
+    match &channel.schema {
+        Some(schema) if !schema.encoding.is_empty() => {
+            let dialect = Dialect::from_encoding(&schema.encoding).map_err(definition_error)?;
+            match msg_path {
+                // Definitions in the log come first; the msg path fills in what they lack.
+                Some(path) => {
+                    Schema::parse_with(&channel.message_type, &schema.text, dialect, &|t| {
+                        path.lookup(t)
+                    })
+                }
+                None => Schema::parse(&channel.message_type, &schema.text, dialect),
+            }
+            .map_err(definition_error)
+        }
+        _ => match msg_path {
+            Some(path) => Schema::parse_with(&channel.message_type, "", dialect_of_wire, &|t| {
+                path.lookup(t)
+            })
+            .map_err(definition_error),
+            None => Err(LogError::MissingDefinition {
+                topic: channel.topic.clone(),
+                message_type: channel.message_type.clone(),
+            }),
+        },
+    }
+}

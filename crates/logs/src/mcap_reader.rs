@@ -1,0 +1,769 @@
+//! MCAP files: the layout (chunks and runs of loose messages with their time ranges) comes from
+//! the summary section when it is present and consistent with the file, else from a linear walk
+//! over the record headers; messages are then read one segment at a time through the mcap
+//! crate's sans-io `LinearReader` (record-length limit, chunk CRCs checked before any record of
+//! the chunk is used) and merged into log-time order.
+
+use std::collections::{HashMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use mcap::records::op;
+use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+
+use crate::merge::{BatchSource, TimeMerge};
+use crate::source::{read_vec_at, ByteSource};
+use crate::{
+    AttachmentInfo, Channel, LogDetails, LogError, Message, MessageStream, MetadataInfo,
+    OpenOptions, SchemaText,
+};
+
+/// The 8 bytes every MCAP file starts and ends with.
+pub(crate) const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+
+/// Loose (unchunked) message records are grouped into segments of at most this many bytes, so
+/// that an unchunked file is still read in bounded memory.
+const LOOSE_SEGMENT_BYTES: u64 = 8 << 20;
+
+/// The part of a record that says what it is: opcode (1) + length (8).
+const RECORD_PREFIX: u64 = 9;
+
+#[derive(Debug, Clone)]
+struct Segment {
+    offset: u64,
+    length: u64,
+    start_ns: u64,
+    /// Channels with messages in it, when the index says so (to skip it for a topic filter).
+    channel_ids: Option<Vec<u16>>,
+    /// A run of unchunked message records (rather than one chunk record).
+    loose: bool,
+}
+
+/// The schema and channel records seen so far; channels get their schema resolved here.
+#[derive(Clone, Default)]
+struct Registry {
+    schemas: HashMap<u16, Arc<SchemaText>>,
+    channels: HashMap<u16, Arc<Channel>>,
+}
+
+impl Registry {
+    fn add_schema(&mut self, id: u16, name: String, encoding: String, data: &[u8]) {
+        self.schemas.insert(
+            id,
+            Arc::new(SchemaText {
+                name,
+                encoding,
+                text: String::from_utf8_lossy(data).into_owned(),
+            }),
+        );
+    }
+
+    fn add_channel(
+        &mut self,
+        path: &Path,
+        offset: u64,
+        record: mcap::records::Channel,
+    ) -> Result<(), LogError> {
+        let schema = if record.schema_id == 0 {
+            None
+        } else {
+            Some(
+                self.schemas
+                    .get(&record.schema_id)
+                    .cloned()
+                    .ok_or_else(|| LogError::McapStructure {
+                        path: path.to_path_buf(),
+                        offset,
+                        message: format!(
+                            "channel {} ({}) refers to schema {}, which no schema record defines",
+                            record.id, record.topic, record.schema_id
+                        ),
+                    })?,
+            )
+        };
+        let channel = Channel {
+            id: u64::from(record.id),
+            message_type: schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+            topic: record.topic,
+            message_encoding: record.message_encoding,
+            schema,
+            metadata: record.metadata,
+        };
+        self.channels.insert(record.id, Arc::new(channel));
+        Ok(())
+    }
+}
+
+/// An opened MCAP file.
+pub(crate) struct McapLog {
+    path: PathBuf,
+    source: Arc<dyn ByteSource>,
+    limit: usize,
+    segments: Vec<Segment>,
+    registry: Registry,
+    details: LogDetails,
+    /// Damage found while walking the file: reported after the messages before it.
+    trailing_error: Option<Arc<LogError>>,
+}
+
+impl McapLog {
+    pub(crate) fn open(
+        path: &Path,
+        source: Arc<dyn ByteSource>,
+        options: &OpenOptions,
+    ) -> Result<Self, LogError> {
+        let limit = usize::try_from(options.record_length_limit).unwrap_or(usize::MAX);
+        let mut log = McapLog {
+            path: path.to_path_buf(),
+            source,
+            limit,
+            segments: Vec::new(),
+            registry: Registry::default(),
+            details: LogDetails {
+                files: vec![path.to_path_buf()],
+                ..LogDetails::default()
+            },
+            trailing_error: None,
+        };
+        let mut magic = [0u8; 8];
+        if log.source.len() < 8
+            || log.source.read_exact_at(&mut magic, 0).is_err()
+            || magic != MAGIC
+        {
+            return Err(LogError::UnknownFormat {
+                path: path.to_path_buf(),
+                reason: "no MCAP magic".into(),
+            });
+        }
+        log.read_header()?;
+        match log.read_summary() {
+            Ok(true) => {}
+            Ok(false) => log.walk()?,
+            Err(problem) => {
+                log.details.index_problem = Some(problem);
+                log.walk()?;
+            }
+        }
+        log.segments
+            .sort_by_key(|segment| (segment.start_ns, segment.offset));
+        Ok(log)
+    }
+
+    fn structure_error(&self, offset: u64, message: String) -> LogError {
+        LogError::McapStructure {
+            path: self.path.clone(),
+            offset,
+            message,
+        }
+    }
+
+    fn mcap_error(&self, offset: u64, what: &str, source: mcap::McapError) -> LogError {
+        LogError::Mcap {
+            path: self.path.clone(),
+            offset,
+            what: what.to_string(),
+            source,
+        }
+    }
+
+    /// Reads the 9-byte prefix of the record at `offset` and checks that the whole record lies
+    /// inside the file.
+    fn record_prefix(&self, offset: u64) -> Result<(u8, u64), LogError> {
+        let file_len = self.source.len();
+        if offset.saturating_add(RECORD_PREFIX) > file_len {
+            return Err(self.structure_error(
+                offset,
+                format!(
+                    "the file ends after {} of the 9 bytes of a record's opcode and length (truncated?)",
+                    file_len.saturating_sub(offset)
+                ),
+            ));
+        }
+        let mut prefix = [0u8; 9];
+        self.source
+            .read_exact_at(&mut prefix, offset)
+            .map_err(crate::error::io_error(&self.path))?;
+        let opcode = prefix[0];
+        let mut len_bytes = [0u8; 8];
+        len_bytes.copy_from_slice(&prefix[1..]);
+        let len = u64::from_le_bytes(len_bytes);
+        let available = file_len - offset - RECORD_PREFIX;
+        if len > available {
+            return Err(self.structure_error(
+                offset,
+                format!(
+                    "record with opcode 0x{opcode:02x} claims {len} bytes but only {available} remain in the file (truncated or corrupt)"
+                ),
+            ));
+        }
+        Ok((opcode, len))
+    }
+
+    /// Reads a whole small record body (schema, channel, metadata, header), bounded by the limit.
+    fn record_body(&self, offset: u64, opcode: u8, len: u64) -> Result<Vec<u8>, LogError> {
+        if len > self.limit as u64 {
+            return Err(self.structure_error(
+                offset,
+                format!(
+                    "record with opcode 0x{opcode:02x} is {len} bytes, over the limit of {}",
+                    self.limit
+                ),
+            ));
+        }
+        read_vec_at(self.source.as_ref(), offset + RECORD_PREFIX, len)
+            .map_err(crate::error::io_error(&self.path))
+    }
+
+    fn read_header(&mut self) -> Result<(), LogError> {
+        let (opcode, len) = self.record_prefix(8)?;
+        if opcode != op::HEADER {
+            return Err(self.structure_error(
+                8,
+                format!("expected the header record (opcode 0x01), found opcode 0x{opcode:02x}"),
+            ));
+        }
+        let body = self.record_body(8, opcode, len)?;
+        match mcap::parse_record(opcode, &body) {
+            Ok(mcap::records::Record::Header(header)) => {
+                self.details.profile = Some(header.profile).filter(|p| !p.is_empty());
+                self.details.library = Some(header.library).filter(|l| !l.is_empty());
+                Ok(())
+            }
+            Ok(_) => Err(self.structure_error(8, "expected a header record".into())),
+            Err(e) => Err(self.mcap_error(8, "header record", e)),
+        }
+    }
+
+    /// Uses the summary section when it exists and its chunk index agrees with the file.
+    /// `Ok(false)`: no usable summary (walk instead); `Err`: a summary that is damaged.
+    fn read_summary(&mut self) -> Result<bool, String> {
+        let file_len = self.source.len();
+        let mut reader = SummaryReader::new_with_options(
+            SummaryReaderOptions::default()
+                .with_file_size(file_len)
+                .with_record_length_limit(self.limit),
+        );
+        let mut pos = 0u64;
+        while let Some(event) = reader.next_event() {
+            match event.map_err(|e| format!("summary section unreadable: {e}"))? {
+                SummaryReadEvent::ReadRequest(n) => {
+                    let n =
+                        n.min(usize::try_from(file_len.saturating_sub(pos)).unwrap_or(usize::MAX));
+                    let buf = reader.insert(n);
+                    self.source
+                        .read_exact_at(buf, pos)
+                        .map_err(|e| format!("summary section unreadable: {e}"))?;
+                    reader.notify_read(n);
+                    pos += n as u64;
+                }
+                SummaryReadEvent::SeekRequest(to) => {
+                    pos = match to {
+                        std::io::SeekFrom::Start(p) => p,
+                        std::io::SeekFrom::End(d) => file_len
+                            .checked_add_signed(d)
+                            .ok_or("summary seek before start")?,
+                        std::io::SeekFrom::Current(d) => pos
+                            .checked_add_signed(d)
+                            .ok_or("summary seek before start")?,
+                    };
+                    reader.notify_seeked(pos);
+                }
+            }
+        }
+        let Some(summary) = reader.finish() else {
+            return Ok(false);
+        };
+        if summary.chunk_indexes.is_empty() {
+            // Unchunked files, or a summary without chunk indexes: the walk finds the messages.
+            return Ok(false);
+        }
+        let mut segments = Vec::with_capacity(summary.chunk_indexes.len());
+        for index in &summary.chunk_indexes {
+            let (opcode, len) = self
+                .record_prefix(index.chunk_start_offset)
+                .map_err(|e| format!("chunk index points at damage: {e}"))?;
+            if opcode != op::CHUNK || len.checked_add(RECORD_PREFIX) != Some(index.chunk_length) {
+                return Err(format!(
+                    "chunk index entry for offset {} does not match the record there",
+                    index.chunk_start_offset
+                ));
+            }
+            *self
+                .details
+                .compression
+                .entry(compression_name(&index.compression))
+                .or_default() += 1;
+            segments.push(Segment {
+                offset: index.chunk_start_offset,
+                length: index.chunk_length,
+                start_ns: index.message_start_time,
+                channel_ids: Some(index.message_index_offsets.keys().copied().collect())
+                    .filter(|ids: &Vec<u16>| !ids.is_empty()),
+                loose: false,
+            });
+        }
+        for schema in summary.schemas.values() {
+            self.registry.add_schema(
+                schema.id,
+                schema.name.clone(),
+                schema.encoding.clone(),
+                &schema.data,
+            );
+        }
+        for channel in summary.channels.values() {
+            let schema = channel.schema.as_ref().map(|s| {
+                self.registry
+                    .schemas
+                    .get(&s.id)
+                    .cloned()
+                    .unwrap_or_else(|| {
+                        Arc::new(SchemaText {
+                            name: s.name.clone(),
+                            encoding: s.encoding.clone(),
+                            text: String::from_utf8_lossy(&s.data).into_owned(),
+                        })
+                    })
+            });
+            self.registry.channels.insert(
+                channel.id,
+                Arc::new(Channel {
+                    id: u64::from(channel.id),
+                    topic: channel.topic.clone(),
+                    message_type: schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                    message_encoding: channel.message_encoding.clone(),
+                    schema,
+                    metadata: channel.metadata.clone(),
+                }),
+            );
+        }
+        self.details.attachments = summary
+            .attachment_indexes
+            .iter()
+            .map(|a| AttachmentInfo {
+                name: a.name.clone(),
+                media_type: a.media_type.clone(),
+                size: a.data_size,
+                log_time_ns: a.log_time,
+            })
+            .collect();
+        for index in &summary.metadata_indexes {
+            let (opcode, len) = self
+                .record_prefix(index.offset)
+                .map_err(|e| format!("metadata index points at damage: {e}"))?;
+            let body = self
+                .record_body(index.offset, opcode, len)
+                .map_err(|e| e.to_string())?;
+            if let Ok(mcap::records::Record::Metadata(m)) = mcap::parse_record(opcode, &body) {
+                self.details.metadata.push(MetadataInfo {
+                    name: m.name,
+                    entries: m.metadata,
+                });
+            } else {
+                return Err(format!(
+                    "metadata index entry for offset {} does not match the record there",
+                    index.offset
+                ));
+            }
+        }
+        self.details.chunk_count = segments.len() as u64;
+        self.details.indexed = true;
+        self.segments = segments;
+        Ok(true)
+    }
+
+    /// Walks the data section record by record (reading only record prefixes and the small
+    /// records), collecting segments. Damage stops the walk; what came before stays readable and
+    /// the damage is reported after it.
+    fn walk(&mut self) -> Result<(), LogError> {
+        self.segments.clear();
+        self.registry = Registry::default();
+        self.details.attachments.clear();
+        self.details.metadata.clear();
+        self.details.compression.clear();
+        self.details.indexed = false;
+        let file_len = self.source.len();
+        let mut offset = 8u64;
+        loop {
+            if offset == file_len {
+                self.trailing_error = Some(Arc::new(self.structure_error(
+                    offset,
+                    "the file ends without a data-end record or footer (truncated?)".into(),
+                )));
+                break;
+            }
+            let (opcode, len) = match self.record_prefix(offset) {
+                Ok(prefix) => prefix,
+                Err(e) => {
+                    self.trailing_error = Some(Arc::new(e));
+                    break;
+                }
+            };
+            match self.walk_record(offset, opcode, len) {
+                Ok(true) => {}
+                Ok(false) => break,
+                Err(e) => {
+                    self.trailing_error = Some(Arc::new(e));
+                    break;
+                }
+            }
+            offset += RECORD_PREFIX + len;
+        }
+        self.details.chunk_count = self.details.compression.values().sum();
+        Ok(())
+    }
+
+    /// Handles one record of the walk; `Ok(false)` at the end of the data section.
+    fn walk_record(&mut self, offset: u64, opcode: u8, len: u64) -> Result<bool, LogError> {
+        match opcode {
+            op::DATA_END | op::FOOTER => return Ok(false),
+            op::CHUNK => {
+                // start, end, uncompressed size, crc, compression length
+                const FIXED: u64 = 8 + 8 + 8 + 4 + 4;
+                if len < FIXED + 8 {
+                    return Err(self.structure_error(
+                        offset,
+                        format!("chunk record of {len} bytes is shorter than a chunk header"),
+                    ));
+                }
+                let mut fixed = [0u8; FIXED as usize];
+                self.source
+                    .read_exact_at(&mut fixed, offset + RECORD_PREFIX)
+                    .map_err(crate::error::io_error(&self.path))?;
+                let start_ns = u64::from_le_bytes(fixed[0..8].try_into().unwrap_or_default());
+                let compression_len = u64::from(u32::from_le_bytes(
+                    fixed[28..32].try_into().unwrap_or_default(),
+                ));
+                if FIXED + compression_len + 8 > len || compression_len > 256 {
+                    return Err(self.structure_error(offset, format!("chunk header names a compression of {compression_len} bytes, which does not fit the record")));
+                }
+                let compression = read_vec_at(
+                    self.source.as_ref(),
+                    offset + RECORD_PREFIX + FIXED,
+                    compression_len,
+                )
+                .map_err(crate::error::io_error(&self.path))?;
+                *self
+                    .details
+                    .compression
+                    .entry(compression_name(&String::from_utf8_lossy(&compression)))
+                    .or_default() += 1;
+                self.segments.push(Segment {
+                    offset,
+                    length: RECORD_PREFIX + len,
+                    start_ns,
+                    channel_ids: None,
+                    loose: false,
+                });
+            }
+            op::MESSAGE => {
+                // channel (2), sequence (4), log time (8)
+                if len < 22 {
+                    return Err(self.structure_error(
+                        offset,
+                        format!("message record of {len} bytes is shorter than a message header"),
+                    ));
+                }
+                let mut header = [0u8; 14];
+                self.source
+                    .read_exact_at(&mut header, offset + RECORD_PREFIX)
+                    .map_err(crate::error::io_error(&self.path))?;
+                let log_time = u64::from_le_bytes(header[6..14].try_into().unwrap_or_default());
+                let record_len = RECORD_PREFIX + len;
+                match self.segments.last_mut() {
+                    // Extend the current run of loose messages while it stays small.
+                    Some(last)
+                        if last.loose
+                            && last.offset + last.length == offset
+                            && last.length + record_len <= LOOSE_SEGMENT_BYTES =>
+                    {
+                        last.length += record_len;
+                        last.start_ns = last.start_ns.min(log_time);
+                    }
+                    _ => {
+                        self.segments.push(Segment {
+                            offset,
+                            length: record_len,
+                            start_ns: log_time,
+                            channel_ids: None,
+                            loose: true,
+                        });
+                    }
+                }
+                return Ok(true);
+            }
+            op::SCHEMA | op::CHANNEL | op::METADATA => {
+                let body = self.record_body(offset, opcode, len)?;
+                match mcap::parse_record(opcode, &body)
+                    .map_err(|e| self.mcap_error(offset, "record", e))?
+                {
+                    mcap::records::Record::Schema { header, data } => {
+                        self.registry
+                            .add_schema(header.id, header.name, header.encoding, &data)
+                    }
+                    mcap::records::Record::Channel(channel) => {
+                        let path = self.path.clone();
+                        self.registry.add_channel(&path, offset, channel)?
+                    }
+                    mcap::records::Record::Metadata(m) => {
+                        self.details.metadata.push(MetadataInfo {
+                            name: m.name,
+                            entries: m.metadata,
+                        })
+                    }
+                    _ => {}
+                }
+            }
+            op::ATTACHMENT => {
+                let info = self.attachment_info(offset, len)?;
+                self.details.attachments.push(info);
+            }
+            _ => {}
+        }
+        Ok(true)
+    }
+
+    /// Reads an attachment's name, media type and size without reading its data.
+    fn attachment_info(&self, offset: u64, len: u64) -> Result<AttachmentInfo, LogError> {
+        let body_start = offset + RECORD_PREFIX;
+        let body_end = body_start + len;
+        let mut cursor = body_start;
+        let read_u32 = |at: &mut u64| -> Result<u32, LogError> {
+            let mut b = [0u8; 4];
+            if *at + 4 > body_end {
+                return Err(self.structure_error(offset, "attachment record too short".into()));
+            }
+            self.source
+                .read_exact_at(&mut b, *at)
+                .map_err(crate::error::io_error(&self.path))?;
+            *at += 4;
+            Ok(u32::from_le_bytes(b))
+        };
+        let mut times = [0u8; 16];
+        if len < 16 {
+            return Err(self.structure_error(offset, "attachment record too short".into()));
+        }
+        self.source
+            .read_exact_at(&mut times, cursor)
+            .map_err(crate::error::io_error(&self.path))?;
+        cursor += 16;
+        let mut strings = Vec::new();
+        for _ in 0..2 {
+            let n = u64::from(read_u32(&mut cursor)?);
+            if cursor + n > body_end || n > 65536 {
+                return Err(self.structure_error(
+                    offset,
+                    "attachment name or media type does not fit the record".into(),
+                ));
+            }
+            let s = read_vec_at(self.source.as_ref(), cursor, n)
+                .map_err(crate::error::io_error(&self.path))?;
+            cursor += n;
+            strings.push(String::from_utf8_lossy(&s).into_owned());
+        }
+        let mut size = [0u8; 8];
+        if cursor + 8 > body_end {
+            return Err(self.structure_error(offset, "attachment record too short".into()));
+        }
+        self.source
+            .read_exact_at(&mut size, cursor)
+            .map_err(crate::error::io_error(&self.path))?;
+        let media_type = strings.pop().unwrap_or_default();
+        let name = strings.pop().unwrap_or_default();
+        Ok(AttachmentInfo {
+            name,
+            media_type,
+            size: u64::from_le_bytes(size),
+            log_time_ns: u64::from_le_bytes(times[0..8].try_into().unwrap_or_default()),
+        })
+    }
+
+    /// The earliest declared start time of any segment (0 for an empty file).
+    pub(crate) fn earliest_start_ns(&self) -> u64 {
+        self.segments.first().map_or(0, |s| s.start_ns)
+    }
+
+    pub(crate) fn channels(&self) -> Vec<Arc<Channel>> {
+        let mut channels: Vec<_> = self.registry.channels.values().cloned().collect();
+        channels.sort_by_key(|c| c.id);
+        channels
+    }
+
+    pub(crate) fn details(&self) -> LogDetails {
+        self.details.clone()
+    }
+
+    pub(crate) fn messages(
+        &self,
+        topics: Option<&HashSet<String>>,
+    ) -> Result<MessageStream<'_>, LogError> {
+        let wanted = topics.cloned();
+        // Channel ids of the wanted topics that the index knows, to skip whole chunks.
+        let known_ids: Option<HashSet<u16>> = wanted.as_ref().map(|topics| {
+            self.registry
+                .channels
+                .iter()
+                .filter(|(_, c)| topics.contains(&c.topic))
+                .map(|(id, _)| *id)
+                .collect()
+        });
+        let segments: Vec<Segment> = self
+            .segments
+            .iter()
+            .filter(|segment| match (&segment.channel_ids, &known_ids) {
+                (Some(ids), Some(wanted)) => ids.iter().any(|id| wanted.contains(id)),
+                _ => true,
+            })
+            .cloned()
+            .collect();
+        let batches = SegmentBatches {
+            log: self,
+            segments,
+            registry: self.registry.clone(),
+            wanted,
+        };
+        let merge = TimeMerge::new(batches);
+        let trailing = self.trailing_error.clone();
+        let path = self.path.clone();
+        Ok(Box::new(
+            merge.chain(trailing.map(move |e| Err(reissue(&path, &e)))),
+        ))
+    }
+}
+
+/// Errors are reported once per stream; a stored one is re-created for each new stream.
+fn reissue(path: &Path, e: &LogError) -> LogError {
+    match e {
+        LogError::McapStructure {
+            offset, message, ..
+        } => LogError::McapStructure {
+            path: path.to_path_buf(),
+            offset: *offset,
+            message: message.clone(),
+        },
+        other => LogError::McapStructure {
+            path: path.to_path_buf(),
+            offset: 0,
+            message: other.to_string(),
+        },
+    }
+}
+
+fn compression_name(name: &str) -> String {
+    if name.is_empty() {
+        "none".into()
+    } else {
+        name.to_string()
+    }
+}
+
+struct SegmentBatches<'a> {
+    log: &'a McapLog,
+    segments: Vec<Segment>,
+    registry: Registry,
+    wanted: Option<HashSet<String>>,
+}
+
+impl BatchSource<Message, LogError> for SegmentBatches<'_> {
+    fn batch_count(&self) -> usize {
+        self.segments.len()
+    }
+
+    fn batch_start(&self, i: usize) -> u64 {
+        self.segments[i].start_ns
+    }
+
+    fn load(&mut self, i: usize) -> Result<Vec<Message>, LogError> {
+        let segment = self.segments[i].clone();
+        let log = self.log;
+        let bytes = read_vec_at(log.source.as_ref(), segment.offset, segment.length)
+            .map_err(crate::error::io_error(&log.path))?;
+        let mut reader = LinearReader::new_with_options(
+            LinearReaderOptions::default()
+                .with_skip_start_magic(true)
+                .with_skip_end_magic(true)
+                .with_validate_chunk_crcs(true)
+                .with_prevalidate_chunk_crcs(true)
+                .with_record_length_limit(log.limit),
+        );
+        let mut fed = false;
+        let mut messages = Vec::new();
+        let what = "chunk";
+        while let Some(event) = reader.next_event() {
+            match event.map_err(|e| log.mcap_error(segment.offset, what, e))? {
+                LinearReadEvent::ReadRequest(_) => {
+                    if fed {
+                        reader.notify_read(0);
+                    } else {
+                        reader.insert(bytes.len()).copy_from_slice(&bytes);
+                        reader.notify_read(bytes.len());
+                        fed = true;
+                    }
+                }
+                LinearReadEvent::Record { opcode, data } => match opcode {
+                    op::MESSAGE => {
+                        let record = mcap::parse_record(opcode, data)
+                            .map_err(|e| log.mcap_error(segment.offset, "message record", e))?;
+                        let mcap::records::Record::Message { header, data } = record else {
+                            continue;
+                        };
+                        let channel = self
+                            .registry
+                            .channels
+                            .get(&header.channel_id)
+                            .cloned()
+                            .ok_or_else(|| LogError::UnknownChannel {
+                                path: log.path.clone(),
+                                channel: u64::from(header.channel_id),
+                                location: format!(
+                                    "the chunk or record run at byte offset {}",
+                                    segment.offset
+                                ),
+                            })?;
+                        if self
+                            .wanted
+                            .as_ref()
+                            .is_some_and(|w| !w.contains(&channel.topic))
+                        {
+                            continue;
+                        }
+                        messages.push(Message {
+                            channel,
+                            log_time_ns: header.log_time,
+                            publish_time_ns: header.publish_time,
+                            data: bytes::Bytes::copy_from_slice(&data),
+                        });
+                    }
+                    op::SCHEMA | op::CHANNEL => {
+                        match mcap::parse_record(opcode, data)
+                            .map_err(|e| log.mcap_error(segment.offset, "record in chunk", e))?
+                        {
+                            mcap::records::Record::Schema { header, data } => {
+                                if !self.registry.schemas.contains_key(&header.id) {
+                                    self.registry.add_schema(
+                                        header.id,
+                                        header.name,
+                                        header.encoding,
+                                        &data,
+                                    );
+                                }
+                            }
+                            mcap::records::Record::Channel(channel) => {
+                                if !self.registry.channels.contains_key(&channel.id) {
+                                    self.registry.add_channel(
+                                        &log.path,
+                                        segment.offset,
+                                        channel,
+                                    )?;
+                                }
+                            }
+                            _ => {}
+                        }
+                    }
+                    _ => {}
+                },
+            }
+        }
+        Ok(messages)
+    }
+}
