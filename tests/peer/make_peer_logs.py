@@ -3,8 +3,8 @@
 
     .venv/bin/python tests/peer/make_peer_logs.py OUT_DIR
 
-For every variant (ros1-none, ros1-bz2, ros1-lz4, ros2-sqlite3, ros2-mcap,
-mcap-ros2, mcap-ros1) it writes the log under OUT_DIR/<variant>/ plus
+For every variant in peerlib.VARIANTS (ros1-*, ros2-*, mcap-*)
+it writes the log under OUT_DIR/<variant>/ plus
 OUT_DIR/<variant>.cat.jsonl (the expected `quovla cat PATH --json` lines, in
 log-time order) and OUT_DIR/<variant>.inspect.json (the expected parts of
 `quovla inspect PATH --json`), so a reader can be debugged without pytest:

@@ -8,7 +8,8 @@ Nothing here uses quovla. The module
 * builds a few messages per topic on five topics, with log times that are not
   in write order across topics;
 * writes them as ROS1 bags (none / bz2 / lz4 chunks), ROS2 bags (sqlite3 and
-  mcap storage) with rosbags, and plain MCAP files with the mcap library
+  mcap storage; metadata v9 and v8; zstd per message, per file, per mcap chunk)
+  with rosbags, and plain MCAP files with the mcap library
   (ros2 profile through mcap-ros2-support, ros1 profile through
   mcap-ros1-support's genpy);
 * reads each file back with an independent peer (rosbags AnyReader, or the mcap
@@ -405,7 +406,11 @@ VARIANTS = [
     "ros1-bz2",
     "ros1-lz4",
     "ros2-sqlite3",
+    "ros2-sqlite3-v8",
+    "ros2-sqlite3-zstd-message",
+    "ros2-sqlite3-zstd-file",
     "ros2-mcap",
+    "ros2-mcap-zstd",
     "mcap-ros2",
     "mcap-ros1",
 ]
@@ -417,6 +422,14 @@ def write_variant(variant: str, out_dir: Path) -> PeerLog:
         return write_ros1(out_dir / f"peer_{variant}.bag", variant.split("-", 1)[1])
     if variant == "ros2-sqlite3":
         return write_ros2(out_dir / "peer_ros2_sqlite3", "sqlite3")
+    if variant == "ros2-sqlite3-v8":
+        return write_ros2(out_dir / "peer_ros2_sqlite3_v8", "sqlite3", version=8)
+    if variant == "ros2-sqlite3-zstd-message":
+        return write_ros2(out_dir / "peer_ros2_zstd_message", "sqlite3", compression="message")
+    if variant == "ros2-sqlite3-zstd-file":
+        return write_ros2(out_dir / "peer_ros2_zstd_file", "sqlite3", compression="file")
+    if variant == "ros2-mcap-zstd":
+        return write_ros2(out_dir / "peer_ros2_mcap_zstd", "mcap", compression="storage")
     if variant == "ros2-mcap":
         return write_ros2(out_dir / "peer_ros2_mcap", "mcap")
     if variant == "mcap-ros2":
@@ -434,36 +447,43 @@ def write_ros1(path: Path, compression: str) -> PeerLog:
     w = Writer(path)
     if compression != "none":
         w.set_compression({"bz2": Writer.CompressionFormat.BZ2, "lz4": Writer.CompressionFormat.LZ4}[compression])
-    # small chunks: messages spread over several chunks whose time ranges overlap
+    # small chunks: messages spread over several chunks whose time ranges overlap; connections
+    # are added when their topic first publishes (as `rosbag record` does), so most connection
+    # records sit in later chunks
     w.chunk_threshold = 2048
     conns = {}
     with w:
-        for topic, msgtype in TOPICS.items():
-            text, md5 = ros1_msgdef(ts, msgtype)
-            conns[topic] = w.add_connection(topic, msgtype, msgdef=text, md5sum=md5, callerid="/peer",
-                                            latching=1 if topic == "/chatter" else None)
         for p in planned:
+            if p.topic not in conns:
+                text, md5 = ros1_msgdef(ts, p.msgtype)
+                conns[p.topic] = w.add_connection(p.topic, p.msgtype, msgdef=text, md5sum=md5, callerid="/peer",
+                                                  latching=1 if p.topic == "/chatter" else None)
             w.write(conns[p.topic], p.log_ns, ts.serialize_ros1(to_rosbags(ts, p.msgtype, p.tree), p.msgtype))
     return PeerLog(path, "ros1", 1, planned, {t: ros1_name(m) for t, m in TOPICS.items()}, "ros1")
 
 
-def write_ros2(path: Path, storage: str) -> PeerLog:
-    from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: PLC0415
+def write_ros2(path: Path, storage: str, version: int = 9, compression: str = "none") -> PeerLog:
+    """rosbags ROS2 bag; compression: none, message / file (zstd, sqlite3), storage (zstd chunks, mcap)."""
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer  # noqa: PLC0415
 
     ts = typestore(2)
     planned = plan(2)
     plugin = StoragePlugin.SQLITE3 if storage == "sqlite3" else StoragePlugin.MCAP
     conns = {}
-    with Writer(path, version=9, storage_plugin=plugin) as w:
-        for topic, msgtype in TOPICS.items():
-            text, digest = ros2_msgdef(ts, msgtype)
-            conns[topic] = w.add_connection(topic, msgtype, msgdef=text, rihs01=digest)
+    w = Writer(path, version=version, storage_plugin=plugin)
+    if compression != "none":
+        w.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
+    with w:
         for p in planned:
+            if p.topic not in conns:
+                text, digest = ros2_msgdef(ts, p.msgtype)
+                conns[p.topic] = w.add_connection(p.topic, p.msgtype, msgdef=text, rihs01=digest)
             w.write(conns[p.topic], p.log_ns, ts.serialize_cdr(to_rosbags(ts, p.msgtype, p.tree), p.msgtype))
     inner = path / f"{path.name}.{'db3' if storage == 'sqlite3' else 'mcap'}"
     fmt = f"ros2-{storage}"
     alt_formats = {"mcap"} if storage == "mcap" else set()
-    return PeerLog(path, fmt, 2, planned, dict(TOPICS), "cdr", alt_paths=[inner], alt_formats=alt_formats)
+    alt_paths = [inner] if compression != "file" else []
+    return PeerLog(path, fmt, 2, planned, dict(TOPICS), "cdr", alt_paths=alt_paths, alt_formats=alt_formats)
 
 
 def write_mcap_ros2(path: Path) -> PeerLog:

@@ -4,8 +4,14 @@ Each variant is one log with five topics (a custom message with every field
 kind, JointState, Image, PoseStamped, String), a few messages each, written
 topic by topic so the file order is not the log-time order:
 
-    ros1-none, ros1-bz2, ros1-lz4   rosbags ROS1 bag v2.0, 2 KiB chunks (several per file)
+    ros1-none, ros1-bz2, ros1-lz4   rosbags ROS1 bag v2.0, 2 KiB chunks (several per file, overlapping
+                                    time ranges, connection records in later chunks), definitions
+                                    with relative type names (Header, Inner) like real ROS1 bags
     ros2-sqlite3, ros2-mcap         rosbags ROS2 bag folder, metadata.yaml v9
+    ros2-sqlite3-v8                 the same with metadata.yaml v8 (QoS profiles as a YAML string)
+    ros2-sqlite3-zstd-message       per-message zstd (compression_mode: message)
+    ros2-sqlite3-zstd-file          the whole .db3 zstd-compressed (.db3.zstd, compression_mode: file)
+    ros2-mcap-zstd                  mcap storage with zstd chunks
     mcap-ros2                       mcap + mcap-ros2-support, zstd 1 KiB chunks
     mcap-ros1                       mcap + mcap-ros1-support (genpy), lz4 1 KiB chunks
 """

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import io
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from PIL import Image as PILImage
@@ -139,8 +139,6 @@ class Segment:
     tgm: float  # gripper motion duration
     tremor: Tremor
     noise_seed: int
-    reorder: tuple[float, float] | None = None  # (start, end) abs s of joint-name reordering
-    extra: dict = field(default_factory=dict)
 
     @property
     def t1(self) -> float:

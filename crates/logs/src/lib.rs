@@ -270,6 +270,21 @@ pub fn open_with(path: &Path, options: &OpenOptions) -> Result<Log, LogError> {
 }
 
 impl Log {
+    /// Reads an MCAP file from any byte source (for example bytes in memory); `name` is what
+    /// errors call it.
+    pub fn from_mcap_source(
+        name: &Path,
+        source: Arc<dyn ByteSource>,
+        options: &OpenOptions,
+    ) -> Result<Log, LogError> {
+        let log = mcap_reader::McapLog::open(name, source, options)?;
+        Ok(Log {
+            path: name.to_path_buf(),
+            format: LogFormat::Mcap,
+            inner: Inner::Mcap(log),
+        })
+    }
+
     /// The path it was opened from.
     pub fn path(&self) -> &Path {
         &self.path

@@ -323,7 +323,8 @@ fn encapsulations() {
         Err(DecodeError::Truncated { offset: 0, needed: 4, available: 2, .. })
     ));
     // Options bytes are ignored; trailing padding is fine.
-    let v = decode(&s, &hex("00010003 2a000000 000000"), WireEncoding::Cdr);
+    let p = hex("00010003 2a000000 000000");
+    let v = decode(&s, &p, WireEncoding::Cdr);
     assert_eq!(json(&v), json!({"x": 42}));
 }
 
@@ -377,8 +378,9 @@ fn errors_name_path_and_offset() {
 #[test]
 fn trailing_bytes_are_allowed() {
     let s = schema("t/X", "int32 x\n", Dialect::Ros1);
+    let p = hex("2a000000 deadbeef");
     let (v, used) = s
-        .decode_prefix(&hex("2a000000 deadbeef"), WireEncoding::Ros1)
+        .decode_prefix(&p, WireEncoding::Ros1)
         .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!((json(&v), used), (json!({"x": 42}), 4));
 }

@@ -9,3 +9,4 @@ mod parse_tests;
 mod real;
 mod samples;
 mod util;
+mod vectors;
