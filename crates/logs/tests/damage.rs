@@ -50,7 +50,10 @@ fn read_all_mcap(bytes: &[u8]) -> (u64, bool) {
             Ok(_) => count += 1,
             Err(e) => {
                 let text = e.to_string();
-                assert!(text.contains("mem.mcap"), "error does not name the file: {text}");
+                assert!(
+                    text.contains("mem.mcap"),
+                    "error does not name the file: {text}"
+                );
                 return (count, true);
             }
         }
@@ -79,7 +82,10 @@ fn mcap_truncated_anywhere_reads_honestly() {
     for name in ["mcap-crate/compressed.mcap", "mcap-crate/uncompressed.mcap"] {
         let bytes = std::fs::read(dir.join(name)).unwrap();
         let (full, error) = read_all_mcap(&bytes);
-        assert!(!error && full == 826, "{name}: intact file reads {full} messages");
+        assert!(
+            !error && full == 826,
+            "{name}: intact file reads {full} messages"
+        );
         let mut cuts = record_boundaries(&bytes);
         // A cut inside the summary section loses no message: all must still be read.
         let data_end = *cuts.iter().find(|&&b| bytes[b] == 0x0f).unwrap();
@@ -92,11 +98,17 @@ fn mcap_truncated_anywhere_reads_honestly() {
                 continue;
             }
             let (count, error) = read_all_mcap(&bytes[..cut]);
-            assert!(count <= full, "{name} cut at {cut}: {count} > {full} messages");
+            assert!(
+                count <= full,
+                "{name} cut at {cut}: {count} > {full} messages"
+            );
             if cut > data_end {
                 assert_eq!(count, full, "{name} cut at {cut}, in the summary section");
             } else {
-                assert!(error, "{name} cut at {cut}: read {count} messages and reported no damage");
+                assert!(
+                    error,
+                    "{name} cut at {cut}: read {count} messages and reported no damage"
+                );
             }
         }
     }
@@ -188,7 +200,11 @@ fn empty_and_garbage_files_are_clear_errors() {
         assert!(e.contains("junk"), "{e}");
     }
     // Right magic, then garbage.
-    for magic in [&b"\x89MCAP0\r\n"[..], b"#ROSBAG V2.0\n", b"SQLite format 3\0"] {
+    for magic in [
+        &b"\x89MCAP0\r\n"[..],
+        b"#ROSBAG V2.0\n",
+        b"SQLite format 3\0",
+    ] {
         let mut bytes = magic.to_vec();
         bytes.extend_from_slice(&garbage);
         let path = dir.join("magic-then-junk");
@@ -216,7 +232,11 @@ fn broken_bag_folders_are_clear_errors() {
         ("not rosbag2", "hello: world\n".to_string()),
         ("future version", good.replace("version: 7", "version: 99")),
         ("missing file", good.replace("cdr_test_0.db3", "nope.db3")),
-        ("bad compression", good.replace("compression_format: \"\"", "compression_format: \"lzma\"").replace("compression_mode: \"\"", "compression_mode: \"FILE\"")),
+        (
+            "bad compression",
+            good.replace("compression_format: \"\"", "compression_format: \"lzma\"")
+                .replace("compression_mode: \"\"", "compression_mode: \"FILE\""),
+        ),
         ("", String::new()),
     ];
     for (what, text) in cases {
@@ -226,7 +246,10 @@ fn broken_bag_folders_are_clear_errors() {
             continue;
         }
         let e = result.expect_err(what);
-        assert!(e.contains("metadata.yaml") || e.contains("nope.db3"), "{what}: {e}");
+        assert!(
+            e.contains("metadata.yaml") || e.contains("nope.db3"),
+            "{what}: {e}"
+        );
     }
 
     // A truncated .db3: SQLite's error, named, no panic.
@@ -237,6 +260,46 @@ fn broken_bag_folders_are_clear_errors() {
         if let Ok(n) = open_and_read(&bag) {
             assert!(n <= 7, "cut at {cut}: {n} messages");
         }
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Split bags (`_0`, `_1`, …) read as one stream, topics unified across files, in time order
+/// whatever the order of `relative_file_paths`.
+#[test]
+fn split_bags_merge_into_one_stream() {
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/ros2");
+    let dir = temp_dir("split");
+    let bag = dir.join("split");
+    std::fs::create_dir_all(&bag).unwrap();
+    // Episode 1 is later than episode 0; list it first to check ordering does not trust it.
+    std::fs::copy(
+        fixtures.join("episode_001/episode_001.db3"),
+        bag.join("split_0.db3"),
+    )
+    .unwrap();
+    std::fs::copy(
+        fixtures.join("episode_000/episode_000.db3"),
+        bag.join("split_1.db3"),
+    )
+    .unwrap();
+    let meta = std::fs::read_to_string(fixtures.join("episode_000/metadata.yaml")).unwrap();
+    let meta = meta.replace("- episode_000.db3", "- split_0.db3\n  - split_1.db3");
+    assert!(
+        meta.contains("split_1.db3"),
+        "fixture metadata layout changed:\n{meta}"
+    );
+    std::fs::write(bag.join("metadata.yaml"), meta).unwrap();
+    let log = quovla_logs::open(&bag).unwrap();
+    assert_eq!(log.details().files.len(), 2);
+    let summary = quovla_logs::summarize(&log).unwrap();
+    assert_eq!(summary.message_count, 2 * 561);
+    assert_eq!(summary.topics.len(), 5);
+    let mut last = 0;
+    for m in log.messages().unwrap() {
+        let m = m.unwrap();
+        assert!(m.log_time_ns >= last);
+        last = m.log_time_ns;
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -65,7 +65,10 @@ fn every_sample_matches_independent_readers() {
         // without any (as `ros2 bag info` does), which must then have a count of 0.
         for (topic, t) in &got {
             if !want_topics.contains_key(*topic) && t.count != 0 {
-                failures.push(format!("{name}: unexpected topic {topic} with {} messages", t.count));
+                failures.push(format!(
+                    "{name}: unexpected topic {topic} with {} messages",
+                    t.count
+                ));
             }
         }
         for (topic, w) in want_topics {

@@ -94,9 +94,18 @@ impl Wire for CdrBe {
 }
 
 enum FailKind {
-    Truncated { needed: usize, available: usize },
-    TooLong { length: u64, needed: u64, available: usize },
-    Budget { limit: usize },
+    Truncated {
+        needed: usize,
+        available: usize,
+    },
+    TooLong {
+        length: u64,
+        needed: u64,
+        available: usize,
+    },
+    Budget {
+        limit: usize,
+    },
     Unsupported(String),
 }
 
@@ -228,11 +237,17 @@ fn run<'a, W: Wire>(
         _wire: PhantomData,
     };
     let Some(root) = types.first() else {
-        return Err(DecodeError::Unsupported("schema without a root type".to_owned()));
+        return Err(DecodeError::Unsupported(
+            "schema without a root type".to_owned(),
+        ));
     };
     if root.ops.is_empty() {
         // An empty root message: CDR writers add one dummy byte; don't insist on it.
-        let used = if W::CDR { payload.len().min(origin + 1) } else { 0 };
+        let used = if W::CDR {
+            payload.len().min(origin + 1)
+        } else {
+            0
+        };
         return Ok((
             Value::Message(Message::new(root.meta.clone(), Box::new([]))),
             used,
@@ -273,9 +288,15 @@ macro_rules! nums {
         let raw = $d.array_bytes($count, $n)?;
         let (chunks, _) = raw.as_chunks::<$n>();
         if W::BIG {
-            chunks.iter().map(|c| <$t>::from_be_bytes(*c)).collect::<Vec<$t>>()
+            chunks
+                .iter()
+                .map(|c| <$t>::from_be_bytes(*c))
+                .collect::<Vec<$t>>()
         } else {
-            chunks.iter().map(|c| <$t>::from_le_bytes(*c)).collect::<Vec<$t>>()
+            chunks
+                .iter()
+                .map(|c| <$t>::from_le_bytes(*c))
+                .collect::<Vec<$t>>()
         }
     }};
 }
@@ -362,7 +383,11 @@ impl<'a, W: Wire> Dec<'a, '_, W> {
         let Some(total) = count.checked_mul(size) else {
             return Err(self.too_long(count as u64, u64::MAX));
         };
-        match self.pos.checked_add(total).and_then(|e| self.buf.get(self.pos..e)) {
+        match self
+            .pos
+            .checked_add(total)
+            .and_then(|e| self.buf.get(self.pos..e))
+        {
             Some(s) => {
                 self.pos += total;
                 Ok(s)
@@ -459,7 +484,9 @@ impl<'a, W: Wire> Dec<'a, '_, W> {
         Ok(match elem {
             // Byte blobs (images, point clouds) are borrowed, never copied.
             Elem::U8 | Elem::ByteI8 => Value::Bytes(self.bytes(n)?),
-            Elem::Bool => Value::BoolArray(self.array_bytes(n, 1)?.iter().map(|&b| b != 0).collect()),
+            Elem::Bool => {
+                Value::BoolArray(self.array_bytes(n, 1)?.iter().map(|&b| b != 0).collect())
+            }
             Elem::I8 => Value::I8Array(
                 self.array_bytes(n, 1)?
                     .iter()
@@ -479,9 +506,9 @@ impl<'a, W: Wire> Dec<'a, '_, W> {
                     Elem::Msg(t) => self.types.get(t).map_or(1, |ty| ty.min_size[W::ENC]),
                     e => e.prim_size(),
                 };
-                // Zero-size elements (empty ROS1 messages) still count one byte each, so a
-                // count can never exceed the bytes left.
-                let needed = (n as u64).saturating_mul(min.max(1));
+                // Zero-size elements (empty ROS1 messages) need no bytes; the value budget
+                // charged next bounds their count instead.
+                let needed = (n as u64).saturating_mul(min);
                 if needed > self.remaining() as u64 {
                     return Err(self.too_long(n as u64, needed));
                 }

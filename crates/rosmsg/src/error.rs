@@ -100,7 +100,10 @@ pub enum DecodeError {
     },
     /// The message would expand to far more values than its size can justify (definitions
     /// made of many zero-size parts); refused to bound memory and time.
-    #[error("{} at offset {offset}: message expands to more than {limit} values", show_path(path))]
+    #[error(
+        "{} at offset {offset}: message expands to more than {limit} values",
+        show_path(path)
+    )]
     TooManyValues {
         /// Field path.
         path: String,

@@ -69,12 +69,17 @@ impl MsgPath {
         }
         let file = format!("{ty}.msg");
         for (i, dir) in self.dirs.iter().enumerate() {
-            for candidate in [dir.join(pkg).join("msg").join(&file), dir.join(pkg).join(&file)] {
+            for candidate in [
+                dir.join(pkg).join("msg").join(&file),
+                dir.join(pkg).join(&file),
+            ] {
                 if candidate.is_file() {
                     return Some(candidate);
                 }
             }
-            let index = self.index.get_or_init(|| self.dirs.iter().map(|d| index_dir(d)).collect());
+            let index = self
+                .index
+                .get_or_init(|| self.dirs.iter().map(|d| index_dir(d)).collect());
             if let Some(pkg_dirs) = index.get(i).and_then(|m| m.get(pkg)) {
                 for pkg_dir in pkg_dirs {
                     let candidate = pkg_dir.join("msg").join(&file);
@@ -127,7 +132,10 @@ fn index_dir(root: &Path) -> HashMap<String, Vec<PathBuf>> {
             }
             if let Some(name) = child.file_name().and_then(OsStr::to_str) {
                 if child.join("msg").is_dir() {
-                    found.entry(name.to_owned()).or_default().push(child.clone());
+                    found
+                        .entry(name.to_owned())
+                        .or_default()
+                        .push(child.clone());
                 }
             }
             if depth + 1 < MAX_SEARCH_DEPTH {

@@ -67,12 +67,14 @@ pub(crate) fn parse_sections(
             }
             if let Some(name) = trimmed.strip_prefix("MSG:") {
                 let name = name.trim();
-                let normalized = normalize_type_name(name).ok_or_else(|| syntax(
-                    &current.name,
-                    line_no,
-                    trimmed,
-                    "invalid type name in `MSG:` header",
-                ))?;
+                let normalized = normalize_type_name(name).ok_or_else(|| {
+                    syntax(
+                        &current.name,
+                        line_no,
+                        trimmed,
+                        "invalid type name in `MSG:` header",
+                    )
+                })?;
                 sections.push(std::mem::replace(
                     &mut current,
                     RawSection {
@@ -100,7 +102,12 @@ pub(crate) fn parse_sections(
             Ok(None) => {}
             Ok(Some(Item::Field(mut f))) => {
                 if current.fields.iter().any(|g| g.name == f.name) {
-                    return Err(syntax(&current.name, line_no, trimmed, "duplicate field name"));
+                    return Err(syntax(
+                        &current.name,
+                        line_no,
+                        trimmed,
+                        "duplicate field name",
+                    ));
                 }
                 f.line = line_no;
                 f.text = trimmed.to_owned();
@@ -295,7 +302,8 @@ fn parse_size(s: &str) -> Result<usize, &'static str> {
     if s.is_empty() || !s.bytes().all(|b| b.is_ascii_digit()) {
         return Err("array or string bound is not a number");
     }
-    s.parse::<usize>().map_err(|_| "array or string bound is too large")
+    s.parse::<usize>()
+        .map_err(|_| "array or string bound is too large")
 }
 
 #[cfg(test)]
@@ -338,7 +346,10 @@ mod tests {
 
     #[test]
     fn constants_and_comments() {
-        let c = constant("string NAME=some text # not a comment in ros1", Dialect::Ros1);
+        let c = constant(
+            "string NAME=some text # not a comment in ros1",
+            Dialect::Ros1,
+        );
         assert_eq!(c.name, "NAME");
         assert_eq!(c.value, "some text # not a comment in ros1");
         let c = constant("string EQ = a=b=c", Dialect::Ros1);
@@ -394,7 +405,10 @@ mod tests {
         assert_eq!(normalize_type_name("a/msg/B").as_deref(), Some("a/B"));
         assert_eq!(normalize_type_name("a/B").as_deref(), Some("a/B"));
         assert_eq!(normalize_type_name("B").as_deref(), Some("B"));
-        assert_eq!(normalize_type_name("a/srv/B_Request").as_deref(), Some("a/srv/B_Request"));
+        assert_eq!(
+            normalize_type_name("a/srv/B_Request").as_deref(),
+            Some("a/srv/B_Request")
+        );
         assert_eq!(normalize_type_name("a//B"), None);
         assert_eq!(normalize_type_name("../B"), None);
         assert_eq!(normalize_type_name(""), None);

@@ -77,7 +77,9 @@ mod tests {
             .map(|(_, e)| e)
             .collect();
         assert_eq!(ends, vec![2, 5, 9, 11]);
-        for bad in ["a.", ".a", "a..b", "a[", "a[]", "a[x]", "a[1]b", "a-b", "a.[1]", "a[-1]"] {
+        for bad in [
+            "a.", ".a", "a..b", "a[", "a[]", "a[x]", "a[1]b", "a-b", "a.[1]", "a[-1]",
+        ] {
             assert_eq!(segs(bad), None, "{bad}");
         }
     }

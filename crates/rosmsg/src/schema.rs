@@ -403,15 +403,14 @@ impl Schema {
                         self.element_type(f)
                     }
                 }
-                (PathType::Primitive(p @ (Primitive::Time | Primitive::Duration)), PathSeg::Name(n))
-                    if n == "sec" || n == "nsec" =>
-                {
-                    PathType::Primitive(if p == Primitive::Time {
-                        Primitive::UInt32
-                    } else {
-                        Primitive::Int32
-                    })
-                }
+                (
+                    PathType::Primitive(p @ (Primitive::Time | Primitive::Duration)),
+                    PathSeg::Name(n),
+                ) if n == "sec" || n == "nsec" => PathType::Primitive(if p == Primitive::Time {
+                    Primitive::UInt32
+                } else {
+                    Primitive::Int32
+                }),
                 (PathType::Array(f), PathSeg::Index(i)) => {
                     if let Some(ArrayKind::Fixed(n)) = f.array {
                         if i >= n {
@@ -577,7 +576,10 @@ impl<'r> Builder<'r> {
                     .collect();
                 let meta = Arc::new(MessageMeta {
                     type_name: sec.name.clone().into_boxed_str(),
-                    field_names: fields.iter().map(|f| f.name.clone().into_boxed_str()).collect(),
+                    field_names: fields
+                        .iter()
+                        .map(|f| f.name.clone().into_boxed_str())
+                        .collect(),
                 });
                 MessageType {
                     name: sec.name,
@@ -679,8 +681,10 @@ fn analyze(types: &mut [MessageType]) -> Result<(), DefinitionError> {
                     }
                     OPEN => {
                         let start = stack.iter().position(|&(s, _)| s == c).unwrap_or(0);
-                        let mut cycle: Vec<String> =
-                            stack[start..].iter().map(|&(s, _)| types[s].name.clone()).collect();
+                        let mut cycle: Vec<String> = stack[start..]
+                            .iter()
+                            .map(|&(s, _)| types[s].name.clone())
+                            .collect();
                         cycle.push(types[c].name.clone());
                         return Err(DefinitionError::Recursive { cycle });
                     }

@@ -24,7 +24,7 @@ fn write_basic(w: &mut Writer) -> Vec<u8> {
         .i64(i64::MIN)
         .u64(u64::MAX)
         .f32(1.125)
-        .f64(-3.1415)
+        .f64(-2.75)
         .str("héllo")
         .done()
 }
@@ -38,13 +38,19 @@ fn primitives_keep_their_exact_type() {
     ] {
         let s = schema("t/Basic", BASIC, dialect);
         let payload = write_basic(&mut w);
-        let (v, used) = s.decode_prefix(&payload, enc).unwrap_or_else(|e| panic!("{e}"));
+        let (v, used) = s
+            .decode_prefix(&payload, enc)
+            .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(used, payload.len());
         let m = v.as_message().unwrap_or_else(|| panic!("not a message"));
         assert_eq!(m.type_name(), "t/Basic");
         let vals: Vec<&Value<'_>> = m.values().iter().collect();
         // ROS1 byte is int8; ROS2 byte is an octet (u8). char is u8 in both.
-        let byte = if dialect == Dialect::Ros1 { Value::I8(-2) } else { Value::U8(0xfe) };
+        let byte = if dialect == Dialect::Ros1 {
+            Value::I8(-2)
+        } else {
+            Value::U8(0xfe)
+        };
         let expected = [
             Value::Bool(true),
             byte,
@@ -58,7 +64,7 @@ fn primitives_keep_their_exact_type() {
             Value::I64(i64::MIN),
             Value::U64(u64::MAX),
             Value::F32(1.125),
-            Value::F64(-3.1415),
+            Value::F64(-2.75),
             Value::String(Cow::Borrowed("héllo")),
         ];
         for (got, want) in vals.iter().zip(expected.iter()) {
@@ -100,9 +106,16 @@ fn cdr_alignment_le_be_and_ros1_packing() {
         assert_eq!(json(&v), json!({"a": 7, "b": 2.5, "c": "hi", "d": [1, -1]}));
         assert_eq!(v.field("d"), Some(&Value::I16Array(vec![1, -1])));
     }
-    let ros1 = [hex("07"), b.to_le_bytes().to_vec(), hex("02000000 6869 02000000 0100 ffff")].concat();
+    let ros1 = [
+        hex("07"),
+        b.to_le_bytes().to_vec(),
+        hex("02000000 6869 02000000 0100 ffff"),
+    ]
+    .concat();
     let s1 = schema("t/Align", ALIGN, Dialect::Ros1);
-    let (v, used) = s1.decode_prefix(&ros1, WireEncoding::Ros1).unwrap_or_else(|e| panic!("{e}"));
+    let (v, used) = s1
+        .decode_prefix(&ros1, WireEncoding::Ros1)
+        .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(used, ros1.len());
     assert_eq!(json(&v), json!({"a": 7, "b": 2.5, "c": "hi", "d": [1, -1]}));
 }
@@ -112,12 +125,22 @@ fn empty_sequences_do_not_align() {
     // As rosidl writers and rosbags do: no padding for a sequence without elements.
     let s = schema("t/E", "float64[] a\nuint8 b\n", Dialect::Ros2);
     let payload = hex("00010000 00000000 09");
-    let (v, used) = s.decode_prefix(&payload, WireEncoding::Cdr).unwrap_or_else(|e| panic!("{e}"));
+    let (v, used) = s
+        .decode_prefix(&payload, WireEncoding::Cdr)
+        .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(json(&v), json!({"a": [], "b": 9}));
     assert_eq!(used, 9);
     // With one element, the elements align to 8.
-    let payload = [hex("00010000 01000000 00000000"), 1.0f64.to_le_bytes().to_vec(), hex("09")].concat();
-    assert_eq!(json(&decode(&s, &payload, WireEncoding::Cdr)), json!({"a": [1.0], "b": 9}));
+    let payload = [
+        hex("00010000 01000000 00000000"),
+        1.0f64.to_le_bytes().to_vec(),
+        hex("09"),
+    ]
+    .concat();
+    assert_eq!(
+        json(&decode(&s, &payload, WireEncoding::Cdr)),
+        json!({"a": [1.0], "b": 9})
+    );
 }
 
 const NESTED: &str = "Item[] items\nuint8 tail\n\
@@ -157,7 +180,11 @@ fn nested_arrays_of_structs() {
 #[test]
 fn empty_messages() {
     let s = schema("std_msgs/msg/Empty", "", Dialect::Ros2);
-    for payload in [hex("00010000 00"), hex("00010000"), hex("00000000 00 000000")] {
+    for payload in [
+        hex("00010000 00"),
+        hex("00010000"),
+        hex("00000000 00 000000"),
+    ] {
         let v = decode(&s, &payload, WireEncoding::Cdr);
         assert_eq!(json(&v), json!({}));
         assert_eq!(v.as_message().map(|m| m.is_empty()), Some(true));
@@ -198,11 +225,20 @@ fn fixed_arrays_of_strings_and_bools() {
             json!({"pad": 1, "names": ["ab", "", "cde"], "flags": [true, false, true],
                    "more": [false, true], "after": -9})
         );
-        assert_eq!(v.field("flags"), Some(&Value::BoolArray(vec![true, false, true])));
+        assert_eq!(
+            v.field("flags"),
+            Some(&Value::BoolArray(vec![true, false, true]))
+        );
     }
     let s = schema("t/F", text, Dialect::Ros1);
     let mut w = Writer::ros1();
-    w.u8(1).str("ab").str("").str("cde").bool(true).bool(false).bool(true);
+    w.u8(1)
+        .str("ab")
+        .str("")
+        .str("cde")
+        .bool(true)
+        .bool(false)
+        .bool(true);
     w.u32(0).i32(3);
     let payload = w.done();
     assert_eq!(
@@ -216,12 +252,21 @@ fn fixed_arrays_of_strings_and_bools() {
 fn byte_arrays_are_borrowed_and_base64() {
     let text = "uint8[] data\nuint8[4] fixed\nchar[] c\nbyte[] b\nint8[] i\nbyte one\n";
     let mut w = Writer::ros1();
-    w.u32(5).bytes(b"hello").bytes(&[0, 1, 2, 255]).u32(2).bytes(b"hi").u32(1).u8(0x80);
+    w.u32(5)
+        .bytes(b"hello")
+        .bytes(&[0, 1, 2, 255])
+        .u32(2)
+        .bytes(b"hi")
+        .u32(1)
+        .u8(0x80);
     w.u32(2).i8(-1).i8(5).u8(0xff);
     let payload = w.done();
     let s = schema("t/B", text, Dialect::Ros1);
     let v = decode(&s, &payload, WireEncoding::Ros1);
-    let data = v.field("data").and_then(|d| d.as_bytes()).unwrap_or_default();
+    let data = v
+        .field("data")
+        .and_then(|d| d.as_bytes())
+        .unwrap_or_default();
     assert_eq!(data, b"hello");
     // Zero-copy: the slice points into the payload.
     let range = payload.as_ptr_range();
@@ -232,7 +277,10 @@ fn byte_arrays_are_borrowed_and_base64() {
                "c": {"base64": "aGk="}, "b": {"base64": "gA=="}, "i": [-1, 5], "one": -1})
     );
     assert_eq!(v.path("fixed[3]").and_then(|x| x.as_f64()), Some(255.0));
-    assert_eq!(v.path("data").and_then(|x| x.as_f64_vec()), Some(vec![104.0, 101.0, 108.0, 108.0, 111.0]));
+    assert_eq!(
+        v.path("data").and_then(|x| x.as_f64_vec()),
+        Some(vec![104.0, 101.0, 108.0, 108.0, 111.0])
+    );
     assert_eq!(v.path("i").and_then(|x| x.len()), Some(2));
 }
 
@@ -240,11 +288,29 @@ fn byte_arrays_are_borrowed_and_base64() {
 fn ros1_time_and_duration() {
     let s = schema("t/T", "time t\nduration d\ntime[] ts\n", Dialect::Ros1);
     let mut w = Writer::ros1();
-    w.u32(1_700_000_000).u32(123_456_789).i32(-2).i32(500_000_000).u32(1).u32(5).u32(6);
+    w.u32(1_700_000_000)
+        .u32(123_456_789)
+        .i32(-2)
+        .i32(500_000_000)
+        .u32(1)
+        .u32(5)
+        .u32(6);
     let payload = w.done();
     let v = decode(&s, &payload, WireEncoding::Ros1);
-    assert_eq!(v.field("t"), Some(&Value::Time { sec: 1_700_000_000, nsec: 123_456_789 }));
-    assert_eq!(v.field("d"), Some(&Value::Duration { sec: -2, nsec: 500_000_000 }));
+    assert_eq!(
+        v.field("t"),
+        Some(&Value::Time {
+            sec: 1_700_000_000,
+            nsec: 123_456_789
+        })
+    );
+    assert_eq!(
+        v.field("d"),
+        Some(&Value::Duration {
+            sec: -2,
+            nsec: 500_000_000
+        })
+    );
     assert_eq!(
         json(&v),
         json!({"t": {"sec": 1_700_000_000u32, "nsec": 123_456_789},
@@ -268,13 +334,23 @@ fn non_finite_floats_are_null() {
 
 #[test]
 fn strings_lossy_terminator_and_zero_length() {
-    let s = schema("t/S", "string a\nstring b\nstring c\nstring d\n", Dialect::Ros2);
+    let s = schema(
+        "t/S",
+        "string a\nstring b\nstring c\nstring d\n",
+        Dialect::Ros2,
+    );
     // a: zero length; b: no NUL terminator; c: invalid UTF-8; d: valid.
     let payload = hex("00010000 00000000 02000000 6869 0000 03000000 ff6100 00 03000000 6f6b00");
     let v = decode(&s, &payload, WireEncoding::Cdr);
-    assert_eq!(json(&v), json!({"a": "", "b": "hi", "c": "\u{fffd}a", "d": "ok"}));
+    assert_eq!(
+        json(&v),
+        json!({"a": "", "b": "hi", "c": "\u{fffd}a", "d": "ok"})
+    );
     assert!(matches!(v.field("c"), Some(Value::String(Cow::Owned(_)))));
-    assert!(matches!(v.field("d"), Some(Value::String(Cow::Borrowed(_)))));
+    assert!(matches!(
+        v.field("d"),
+        Some(Value::String(Cow::Borrowed(_)))
+    ));
 }
 
 #[test]
@@ -292,9 +368,15 @@ fn wstring_both_unit_widths() {
     }
     // A surrogate pair survives.
     let pair = hex("00010000 02000000 3dd8 00de 0100");
-    assert_eq!(str_at(&decode(&s, &pair, WireEncoding::Cdr), "w"), "\u{1f600}");
+    assert_eq!(
+        str_at(&decode(&s, &pair, WireEncoding::Cdr), "w"),
+        "\u{1f600}"
+    );
     // wstring has no ROS1 encoding.
-    assert!(matches!(s.decode(&hex("00000000"), WireEncoding::Ros1), Err(DecodeError::Unsupported(_))));
+    assert!(matches!(
+        s.decode(&hex("00000000"), WireEncoding::Ros1),
+        Err(DecodeError::Unsupported(_))
+    ));
 }
 
 #[test]
@@ -320,7 +402,12 @@ fn encapsulations() {
     }
     assert!(matches!(
         s.decode(&hex("0001"), WireEncoding::Cdr),
-        Err(DecodeError::Truncated { offset: 0, needed: 4, available: 2, .. })
+        Err(DecodeError::Truncated {
+            offset: 0,
+            needed: 4,
+            available: 2,
+            ..
+        })
     ));
     // Options bytes are ignored; trailing padding is fine.
     let p = hex("00010003 2a000000 000000");
@@ -342,7 +429,12 @@ fn errors_name_path_and_offset() {
         Err(e @ DecodeError::Truncated { .. }) => {
             assert_eq!(
                 e,
-                DecodeError::Truncated { path: "pose.position.y".into(), offset: 12, needed: 8, available: 2 }
+                DecodeError::Truncated {
+                    path: "pose.position.y".into(),
+                    offset: 12,
+                    needed: 8,
+                    available: 2
+                }
             );
             assert!(e.to_string().contains("pose.position.y"), "{e}");
         }
@@ -350,10 +442,23 @@ fn errors_name_path_and_offset() {
     }
     // names[3] has a length running past the end.
     let mut w = Writer::cdr_le();
-    w.f64(1.0).f64(2.0).u32(4).str("a").str("b").str("c").u32(1000).bytes(b"xy");
+    w.f64(1.0)
+        .f64(2.0)
+        .u32(4)
+        .str("a")
+        .str("b")
+        .str("c")
+        .u32(1000)
+        .bytes(b"xy");
     let payload = w.done();
     match s.decode(&payload, WireEncoding::Cdr) {
-        Err(DecodeError::LengthTooLarge { path, length, offset, available, .. }) => {
+        Err(DecodeError::LengthTooLarge {
+            path,
+            length,
+            offset,
+            available,
+            ..
+        }) => {
             assert_eq!(path, "names[3]");
             assert_eq!(length, 1000);
             assert_eq!(offset, payload.len() - 2);
@@ -366,7 +471,12 @@ fn errors_name_path_and_offset() {
     w.f64(1.0).f64(2.0).u32(u32::MAX);
     let payload = w.done();
     match s.decode(&payload, WireEncoding::Cdr) {
-        Err(DecodeError::LengthTooLarge { path, length, needed, .. }) => {
+        Err(DecodeError::LengthTooLarge {
+            path,
+            length,
+            needed,
+            ..
+        }) => {
             assert_eq!(path, "names");
             assert_eq!(length, u64::from(u32::MAX));
             assert_eq!(needed, u64::from(u32::MAX) * 4);
@@ -392,28 +502,57 @@ fn accessors() {
                 MSG: sub/Sub\nint16 k\n";
     let s = schema("t/Acc", text, Dialect::Ros1);
     let mut w = Writer::ros1();
-    w.u32(3).f64(0.5).f64(1.5).f64(2.5).f32(1.0).f32(2.0).u32(2).i32(-1).i32(7);
+    w.u32(3)
+        .f64(0.5)
+        .f64(1.5)
+        .f64(2.5)
+        .f32(1.0)
+        .f32(2.0)
+        .u32(2)
+        .i32(-1)
+        .i32(7);
     w.u64(1 << 60).bool(true).str("joint").u32(2).i16(4).i16(-4);
     let payload = w.done();
     let v = decode(&s, &payload, WireEncoding::Ros1);
     assert_eq!(v.path("position[1]").and_then(|x| x.as_f64()), Some(1.5));
     assert_eq!(v.path("position[3]"), None);
-    assert_eq!(v.path("position").and_then(|x| x.as_f64_vec()), Some(vec![0.5, 1.5, 2.5]));
-    assert_eq!(v.path("f").and_then(|x| x.as_f64_vec()), Some(vec![1.0, 2.0]));
-    assert_eq!(v.path("ints[0]").map(|x| x.into_owned()), Some(Value::I32(-1)));
+    assert_eq!(
+        v.path("position").and_then(|x| x.as_f64_vec()),
+        Some(vec![0.5, 1.5, 2.5])
+    );
+    assert_eq!(
+        v.path("f").and_then(|x| x.as_f64_vec()),
+        Some(vec![1.0, 2.0])
+    );
+    assert_eq!(
+        v.path("ints[0]").map(|x| x.into_owned()),
+        Some(Value::I32(-1))
+    );
     assert_eq!(v.path("big").and_then(|x| x.as_u64()), Some(1 << 60));
     assert_eq!(v.path("big").and_then(|x| x.as_i64()), Some(1 << 60));
     assert_eq!(v.path("ok").and_then(|x| x.as_bool()), Some(true));
     assert_eq!(v.path("ok").and_then(|x| x.as_f64()), Some(1.0));
-    assert_eq!(v.path("name").and_then(|x| x.as_str().map(str::len)), Some(5));
+    assert_eq!(
+        v.path("name").and_then(|x| x.as_str().map(str::len)),
+        Some(5)
+    );
     assert_eq!(v.path("subs[1].k").and_then(|x| x.as_i64()), Some(-4));
     assert_eq!(v.path("subs").and_then(|x| x.as_f64_vec()), None);
-    assert_eq!(v.path("subs").and_then(|x| x.as_array().map(<[_]>::len)), Some(2));
+    assert_eq!(
+        v.path("subs").and_then(|x| x.as_array().map(<[_]>::len)),
+        Some(2)
+    );
     assert_eq!(v.path("position[0].x"), None);
     assert_eq!(v.path("nope"), None);
     assert_eq!(v.path("name[0]"), None);
     assert_eq!(v.path("").map(|x| x.is_array()), Some(false));
     assert_eq!(v.field("ints").and_then(|x| x.is_empty()), Some(false));
-    let names: Vec<&str> = v.as_message().map(|m| m.fields().map(|(n, _)| n).collect()).unwrap_or_default();
-    assert_eq!(names, ["position", "f", "ints", "big", "ok", "name", "subs"]);
+    let names: Vec<&str> = v
+        .as_message()
+        .map(|m| m.fields().map(|(n, _)| n).collect())
+        .unwrap_or_default();
+    assert_eq!(
+        names,
+        ["position", "f", "ints", "big", "ok", "name", "subs"]
+    );
 }

@@ -26,17 +26,26 @@ impl Rng {
     }
 }
 
-const SEP: &str = "================================================================================";
+const SEP: &str =
+    "================================================================================";
 
 fn schemas() -> Vec<(Schema, Vec<u8>, WireEncoding)> {
     let mut out = Vec::new();
     out.push((
-        schema("sensor_msgs/msg/JointState", &joint_state_ros2(), Dialect::Ros2),
+        schema(
+            "sensor_msgs/msg/JointState",
+            &joint_state_ros2(),
+            Dialect::Ros2,
+        ),
         joint_state_cdr(false),
         WireEncoding::Cdr,
     ));
     out.push((
-        schema("sensor_msgs/msg/JointState", &joint_state_ros2(), Dialect::Ros2),
+        schema(
+            "sensor_msgs/msg/JointState",
+            &joint_state_ros2(),
+            Dialect::Ros2,
+        ),
         joint_state_cdr(true),
         WireEncoding::Cdr,
     ));
@@ -58,9 +67,22 @@ fn schemas() -> Vec<(Schema, Vec<u8>, WireEncoding)> {
     );
     let mut w = Writer::cdr_le();
     w.u32(2).u8(1).f64(0.5).u32(1).str("x").u32(1).bool(true);
-    w.u8(2).f64(1.5).u32(0).u32(0).u32(1).u32(0x41).u32(3).u8(0).u8(0).u8(0);
+    w.u8(2)
+        .f64(1.5)
+        .u32(0)
+        .u32(0)
+        .u32(1)
+        .u32(0x41)
+        .u32(3)
+        .u8(0)
+        .u8(0)
+        .u8(0);
     w.u32(1).u32(2).u32(3).u32(4);
-    let nested_ros2 = schema("t/Nested", &nested.replace("time[2] t", "int32[4] t"), Dialect::Ros2);
+    let nested_ros2 = schema(
+        "t/Nested",
+        &nested.replace("time[2] t", "int32[4] t"),
+        Dialect::Ros2,
+    );
     out.push((nested_ros2, w.done(), WireEncoding::Cdr));
     out
 }
@@ -91,7 +113,11 @@ fn random_payloads_never_panic() {
                 _ => {
                     let mut p = valid.clone();
                     let at = rng.below(p.len().saturating_sub(4));
-                    let v = if rng.below(2) == 0 { u32::MAX - rng.below(16) as u32 } else { rng.next() as u32 };
+                    let v = if rng.below(2) == 0 {
+                        u32::MAX - rng.below(16) as u32
+                    } else {
+                        rng.next() as u32
+                    };
                     p[at..at + 4].copy_from_slice(&v.to_le_bytes());
                     p
                 }
@@ -114,15 +140,20 @@ fn random_payloads_never_panic() {
 #[test]
 fn every_truncation_fails_cleanly() {
     for (s, valid, enc) in schemas() {
-        let (_, used) = s.decode_prefix(&valid, enc).unwrap_or_else(|e| panic!("{e}"));
+        let (_, used) = s
+            .decode_prefix(&valid, enc)
+            .unwrap_or_else(|e| panic!("{e}"));
         for cut in 0..valid.len() {
             match s.decode_prefix(&valid[..cut], enc) {
                 // Only the CDR end padding may be cut off.
-                Ok((_, n)) => assert!(cut >= used && n <= cut, "{}: cut {cut} decoded", s.root_name()),
-                Err(
-                    DecodeError::Truncated { .. }
-                    | DecodeError::LengthTooLarge { .. },
-                ) => assert!(cut < used),
+                Ok((_, n)) => assert!(
+                    cut >= used && n <= cut,
+                    "{}: cut {cut} decoded",
+                    s.root_name()
+                ),
+                Err(DecodeError::Truncated { .. } | DecodeError::LengthTooLarge { .. }) => {
+                    assert!(cut < used)
+                }
                 Err(e) => panic!("{}: cut {cut}: unexpected {e}", s.root_name()),
             }
         }
@@ -131,7 +162,11 @@ fn every_truncation_fails_cleanly() {
 
 #[test]
 fn huge_counts_fail_before_allocating() {
-    let s = schema("sensor_msgs/msg/JointState", &joint_state_ros2(), Dialect::Ros2);
+    let s = schema(
+        "sensor_msgs/msg/JointState",
+        &joint_state_ros2(),
+        Dialect::Ros2,
+    );
     let mut w = Writer::cdr_le();
     w.i32(1).u32(2).str("f").u32(u32::MAX);
     match s.decode(&w.done(), WireEncoding::Cdr) {
@@ -147,19 +182,44 @@ fn huge_counts_fail_before_allocating() {
         other => panic!("{other:?}"),
     }
     // Fixed sizes come from the (equally untrusted) definition.
-    for def in ["uint8[4000000000] x\n", "string[1000000000] s\n", "float64[18446744073709551615] f\n", "t/E[4000000000] e\n================\nMSG: t/E\n"] {
+    for def in [
+        "uint8[4000000000] x\n",
+        "string[1000000000] s\n",
+        "float64[18446744073709551615] f\n",
+    ] {
         let s = schema("t/Huge", def, Dialect::Ros1);
         assert!(
-            matches!(s.decode(&[0u8; 64], WireEncoding::Ros1), Err(DecodeError::LengthTooLarge { .. })),
+            matches!(
+                s.decode(&[0u8; 64], WireEncoding::Ros1),
+                Err(DecodeError::LengthTooLarge { .. })
+            ),
             "{def}"
         );
     }
-    // Empty ROS1 messages take no bytes, yet a count cannot exceed the bytes left.
+    // Empty ROS1 messages take no bytes: the value budget bounds their count.
+    let s = schema(
+        "t/Huge",
+        &format!("E[4000000000] e\n{SEP}\nMSG: t/E\n"),
+        Dialect::Ros1,
+    );
+    assert!(matches!(
+        s.decode(&[0u8; 64], WireEncoding::Ros1),
+        Err(DecodeError::TooManyValues { .. })
+    ));
     let s = schema("t/Es", &format!("E[] es\n{SEP}\nMSG: t/E\n"), Dialect::Ros1);
     let p = [0xff, 0xff, 0xff, 0x7f, 0, 0, 0, 0];
-    assert!(matches!(s.decode(&p, WireEncoding::Ros1), Err(DecodeError::LengthTooLarge { .. })));
-    let p = [3, 0, 0, 0, 0, 0, 0, 0];
-    assert_eq!(s.decode(&p, WireEncoding::Ros1).ok().and_then(|v| v.path("es").and_then(|a| a.len())), Some(3));
+    assert!(matches!(
+        s.decode(&p, WireEncoding::Ros1),
+        Err(DecodeError::TooManyValues { .. })
+    ));
+    // A legitimate handful decodes even with no bytes after the count.
+    let p = [3, 0, 0, 0];
+    assert_eq!(
+        s.decode(&p, WireEncoding::Ros1)
+            .ok()
+            .and_then(|v| v.path("es").and_then(|a| a.len())),
+        Some(3)
+    );
 }
 
 /// Ten fields of the previous level, eight levels deep, over a zero-size leaf: 10^8 values
@@ -181,16 +241,30 @@ fn zero_size_blowups_are_refused_quickly() {
     let start = Instant::now();
     // ROS1: empty leaf messages occupy no bytes at all.
     let s = schema("t/Root", &blowup(""), Dialect::Ros1);
-    assert!(matches!(s.decode(&[], WireEncoding::Ros1), Err(DecodeError::TooManyValues { .. })));
+    assert!(matches!(
+        s.decode(&[], WireEncoding::Ros1),
+        Err(DecodeError::TooManyValues { .. })
+    ));
     // CDR: zero-length fixed arrays occupy no bytes.
-    let s = schema("t/Root", &blowup("uint8[0] z\nstring[0] s\n"), Dialect::Ros2);
-    assert!(matches!(s.decode(&[0, 1, 0, 0], WireEncoding::Cdr), Err(DecodeError::TooManyValues { .. })));
+    let s = schema(
+        "t/Root",
+        &blowup("uint8[0] z\nstring[0] s\n"),
+        Dialect::Ros2,
+    );
+    assert!(matches!(
+        s.decode(&[0, 1, 0, 0], WireEncoding::Cdr),
+        Err(DecodeError::TooManyValues { .. })
+    ));
     assert!(start.elapsed().as_secs() < 10, "took {:?}", start.elapsed());
 }
 
 #[test]
 fn random_definitions_never_panic() {
-    let base = [joint_state_ros2(), joint_state_ros1(), vectors::ARRAYS_DEF.to_owned()];
+    let base = [
+        joint_state_ros2(),
+        joint_state_ros1(),
+        vectors::ARRAYS_DEF.to_owned(),
+    ];
     let alphabet = b"abcXYZ019_/[]<=# \n\"'=.-MSG:";
     let mut rng = Rng(42);
     let mut parsed = 0;
@@ -207,7 +281,11 @@ fn random_definitions_never_panic() {
             }
         }
         let text = String::from_utf8_lossy(&text);
-        let dialect = if i % 2 == 0 { Dialect::Ros2 } else { Dialect::Ros1 };
+        let dialect = if i % 2 == 0 {
+            Dialect::Ros2
+        } else {
+            Dialect::Ros1
+        };
         if let Ok(s) = Schema::parse("pkg/msg/Root", &text, dialect) {
             parsed += 1;
             for _ in 0..5 {

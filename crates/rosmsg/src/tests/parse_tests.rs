@@ -4,11 +4,11 @@ use std::collections::HashMap;
 
 use super::util::schema;
 use crate::{
-    ArrayKind, DefinitionError, Dialect, FieldType, MsgPath, PathError, PathType, Primitive,
-    Schema,
+    ArrayKind, DefinitionError, Dialect, FieldType, MsgPath, PathError, PathType, Primitive, Schema,
 };
 
-const SEP: &str = "================================================================================";
+const SEP: &str =
+    "================================================================================";
 
 /// ROS1 geometry_msgs/PoseStamped as a ROS1 bag connection header carries it.
 fn ros1_pose_stamped() -> String {
@@ -48,13 +48,19 @@ fn ros1_pose_stamped() -> String {
 
 fn field_type_name(s: &Schema, ty: &str, field: &str) -> String {
     let t = s.get(ty).unwrap_or_else(|| panic!("no type {ty}"));
-    let f = t.field(field).unwrap_or_else(|| panic!("no field {ty}.{field}"));
+    let f = t
+        .field(field)
+        .unwrap_or_else(|| panic!("no field {ty}.{field}"));
     f.type_text()
 }
 
 #[test]
 fn ros1_sections_and_unqualified_names() {
-    let s = schema("geometry_msgs/PoseStamped", &ros1_pose_stamped(), Dialect::Ros1);
+    let s = schema(
+        "geometry_msgs/PoseStamped",
+        &ros1_pose_stamped(),
+        Dialect::Ros1,
+    );
     assert_eq!(s.root_name(), "geometry_msgs/PoseStamped");
     assert_eq!(s.dialect(), Dialect::Ros1);
     let names: Vec<&str> = s.types().iter().map(|t| t.name()).collect();
@@ -69,25 +75,42 @@ fn ros1_sections_and_unqualified_names() {
         ]
     );
     // Bare `Header` is std_msgs/Header; bare `Pose`/`Point` are in the enclosing package.
-    assert_eq!(field_type_name(&s, "geometry_msgs/PoseStamped", "header"), "std_msgs/Header");
-    assert_eq!(field_type_name(&s, "geometry_msgs/PoseStamped", "pose"), "geometry_msgs/Pose");
-    assert_eq!(field_type_name(&s, "geometry_msgs/Pose", "position"), "geometry_msgs/Point");
-    let header = s.get("std_msgs/Header").map(|t| t.fields().to_vec()).unwrap_or_default();
-    let kinds: Vec<(String, FieldType)> =
-        header.iter().map(|f| (f.name.clone(), f.ty)).collect();
+    assert_eq!(
+        field_type_name(&s, "geometry_msgs/PoseStamped", "header"),
+        "std_msgs/Header"
+    );
+    assert_eq!(
+        field_type_name(&s, "geometry_msgs/PoseStamped", "pose"),
+        "geometry_msgs/Pose"
+    );
+    assert_eq!(
+        field_type_name(&s, "geometry_msgs/Pose", "position"),
+        "geometry_msgs/Point"
+    );
+    let header = s
+        .get("std_msgs/Header")
+        .map(|t| t.fields().to_vec())
+        .unwrap_or_default();
+    let kinds: Vec<(String, FieldType)> = header.iter().map(|f| (f.name.clone(), f.ty)).collect();
     assert_eq!(
         kinds,
         [
             ("seq".to_owned(), FieldType::Primitive(Primitive::UInt32)),
             ("stamp".to_owned(), FieldType::Primitive(Primitive::Time)),
-            ("frame_id".to_owned(), FieldType::Primitive(Primitive::String)),
+            (
+                "frame_id".to_owned(),
+                FieldType::Primitive(Primitive::String)
+            ),
         ]
     );
     // FieldType::Message indexes Schema::types.
     let pose = s.root().field("pose").map(|f| f.ty);
     match pose {
         Some(FieldType::Message(i)) => {
-            assert_eq!(s.message_type(i).map(|t| t.name()), Some("geometry_msgs/Pose"))
+            assert_eq!(
+                s.message_type(i).map(|t| t.name()),
+                Some("geometry_msgs/Pose")
+            )
         }
         other => panic!("pose is {other:?}"),
     }
@@ -126,8 +149,14 @@ fn ros2_msg_and_plain_names_are_the_same_type() {
         Some("geometry_msgs/Pose")
     );
     // Unqualified names resolve within the package in ROS2 too.
-    assert_eq!(field_type_name(&s, "geometry_msgs/Pose", "position"), "geometry_msgs/Point");
-    assert_eq!(field_type_name(&s, "geometry_msgs/PoseStamped", "more"), "geometry_msgs/Pose[]");
+    assert_eq!(
+        field_type_name(&s, "geometry_msgs/Pose", "position"),
+        "geometry_msgs/Point"
+    );
+    assert_eq!(
+        field_type_name(&s, "geometry_msgs/PoseStamped", "more"),
+        "geometry_msgs/Pose[]"
+    );
 }
 
 #[test]
@@ -158,7 +187,12 @@ fn constants_keep_hashes_and_equals_in_strings() {
 
     let text = "string Q=\"x # y\" # comment\nstring P=plain # comment\nint8 N=-5\nint8 n\n";
     let s = schema("pkg/C", text, Dialect::Ros2);
-    let c: Vec<&str> = s.root().constants().iter().map(|c| c.value.as_str()).collect();
+    let c: Vec<&str> = s
+        .root()
+        .constants()
+        .iter()
+        .map(|c| c.value.as_str())
+        .collect();
     assert_eq!(c, ["\"x # y\"", "plain", "-5"]);
 }
 
@@ -169,10 +203,20 @@ fn ros2_defaults_are_kept() {
                 string s \"hi # not a comment\" # comment\n\
                 bool b\n";
     let s = schema("pkg/D", text, Dialect::Ros2);
-    let d: Vec<Option<&str>> = s.root().fields().iter().map(|f| f.default.as_deref()).collect();
+    let d: Vec<Option<&str>> = s
+        .root()
+        .fields()
+        .iter()
+        .map(|f| f.default.as_deref())
+        .collect();
     assert_eq!(
         d,
-        [Some("5"), Some("[1.0, 2.0]"), Some("\"hi # not a comment\""), None]
+        [
+            Some("5"),
+            Some("[1.0, 2.0]"),
+            Some("\"hi # not a comment\""),
+            None
+        ]
     );
 }
 
@@ -189,26 +233,43 @@ fn arrays_and_bounds() {
     assert_eq!(f[0].string_bound, Some(10));
     assert_eq!(f[0].array, None);
     assert_eq!(f[1].array, Some(ArrayKind::Bounded(5)));
-    assert_eq!((f[2].string_bound, f[2].array), (Some(3), Some(ArrayKind::Bounded(2))));
+    assert_eq!(
+        (f[2].string_bound, f[2].array),
+        (Some(3), Some(ArrayKind::Bounded(2)))
+    );
     assert_eq!(f[3].array, Some(ArrayKind::Fixed(3)));
     assert_eq!(f[4].array, Some(ArrayKind::Unbounded));
     assert_eq!(f[5].ty, FieldType::Primitive(Primitive::WString));
     let texts: Vec<String> = f.iter().map(|f| f.type_text()).collect();
     assert_eq!(
         texts,
-        ["string<=10", "int32[<=5]", "string<=3[<=2]", "float64[3]", "uint8[]", "wstring"]
+        [
+            "string<=10",
+            "int32[<=5]",
+            "string<=3[<=2]",
+            "float64[3]",
+            "uint8[]",
+            "wstring"
+        ]
     );
 }
 
 #[test]
 fn header_rule_is_ros1_only() {
-    let ros1 = format!("Header h\n{SEP}\nMSG: std_msgs/Header\nuint32 seq\ntime stamp\nstring frame_id\n");
+    let ros1 =
+        format!("Header h\n{SEP}\nMSG: std_msgs/Header\nuint32 seq\ntime stamp\nstring frame_id\n");
     let s = schema("my_pkg/Stamped", &ros1, Dialect::Ros1);
-    assert_eq!(field_type_name(&s, "my_pkg/Stamped", "h"), "std_msgs/Header");
+    assert_eq!(
+        field_type_name(&s, "my_pkg/Stamped", "h"),
+        "std_msgs/Header"
+    );
     // ROS2: a bare `Header` is my_pkg/Header, which is not defined.
     let ros2 = format!("Header h\n{SEP}\nMSG: std_msgs/Header\nstring frame_id\n");
     match Schema::parse("my_pkg/msg/Stamped", &ros2, Dialect::Ros2) {
-        Err(DefinitionError::MissingType { type_name, referenced_by }) => {
+        Err(DefinitionError::MissingType {
+            type_name,
+            referenced_by,
+        }) => {
             assert_eq!(type_name, "my_pkg/Header");
             assert_eq!(referenced_by, "my_pkg/Stamped");
         }
@@ -228,7 +289,10 @@ fn comments_blank_lines_whitespace_crlf() {
     let s = schema("pkg/X", text, Dialect::Ros1);
     let names: Vec<&str> = s.root().fields().iter().map(|f| f.name.as_str()).collect();
     assert_eq!(names, ["a", "b", "c"]);
-    assert_eq!(s.root().fields()[2].ty, FieldType::Primitive(Primitive::String));
+    assert_eq!(
+        s.root().fields()[2].ty,
+        FieldType::Primitive(Primitive::String)
+    );
 }
 
 #[test]
@@ -250,8 +314,14 @@ fn missing_type_names_it() {
     // Missing inside a dependency section names the section's type.
     let text = format!("Inner i\n{SEP}\nMSG: pkg/Inner\nOther o\n");
     match Schema::parse("pkg/Outer", &text, Dialect::Ros1) {
-        Err(DefinitionError::MissingType { type_name, referenced_by }) => {
-            assert_eq!((type_name.as_str(), referenced_by.as_str()), ("pkg/Other", "pkg/Inner"));
+        Err(DefinitionError::MissingType {
+            type_name,
+            referenced_by,
+        }) => {
+            assert_eq!(
+                (type_name.as_str(), referenced_by.as_str()),
+                ("pkg/Other", "pkg/Inner")
+            );
         }
         other => panic!("expected MissingType, got {other:?}"),
     }
@@ -301,7 +371,12 @@ fn deep_nesting_is_bounded_without_recursion() {
 fn syntax_error_names_line() {
     let text = "int32 a\n# comment\nfloat64[x] b\nint32 c\n";
     match Schema::parse("pkg/S", text, Dialect::Ros1) {
-        Err(DefinitionError::Syntax { line, text, type_name, .. }) => {
+        Err(DefinitionError::Syntax {
+            line,
+            text,
+            type_name,
+            ..
+        }) => {
             assert_eq!(line, 3);
             assert_eq!(text, "float64[x] b");
             assert_eq!(type_name, "pkg/S");
@@ -332,7 +407,11 @@ fn syntax_error_names_line() {
     ));
     // A separator must be followed by a MSG: header.
     assert!(matches!(
-        Schema::parse("pkg/S", &format!("int32 a\n{SEP}\nint32 b\n"), Dialect::Ros1),
+        Schema::parse(
+            "pkg/S",
+            &format!("int32 a\n{SEP}\nint32 b\n"),
+            Dialect::Ros1
+        ),
         Err(DefinitionError::Syntax { line: 3, .. })
     ));
     assert!(matches!(
@@ -354,11 +433,23 @@ fn idl_sections_and_encodings_are_unsupported() {
     ));
     assert_eq!(Dialect::from_encoding("ros1msg"), Ok(Dialect::Ros1));
     assert_eq!(Dialect::from_encoding("ros2msg"), Ok(Dialect::Ros2));
-    assert!(matches!(Dialect::from_encoding("ros2idl"), Err(DefinitionError::Unsupported(_))));
-    assert!(matches!(Dialect::from_encoding("jsonschema"), Err(DefinitionError::Unsupported(_))));
+    assert!(matches!(
+        Dialect::from_encoding("ros2idl"),
+        Err(DefinitionError::Unsupported(_))
+    ));
+    assert!(matches!(
+        Dialect::from_encoding("jsonschema"),
+        Err(DefinitionError::Unsupported(_))
+    ));
     use crate::WireEncoding;
-    assert_eq!(WireEncoding::from_message_encoding("cdr"), Ok(WireEncoding::Cdr));
-    assert_eq!(WireEncoding::from_message_encoding("ros1"), Ok(WireEncoding::Ros1));
+    assert_eq!(
+        WireEncoding::from_message_encoding("cdr"),
+        Ok(WireEncoding::Cdr)
+    );
+    assert_eq!(
+        WireEncoding::from_message_encoding("ros1"),
+        Ok(WireEncoding::Ros1)
+    );
     assert!(WireEncoding::from_message_encoding("protobuf").is_err());
 }
 
@@ -383,8 +474,14 @@ fn unqualified_root_finds_unique_section() {
 #[test]
 fn resolver_supplies_missing_types_and_empty_root() {
     let files: HashMap<&str, &str> = HashMap::from([
-        ("sensor_msgs/JointState", "std_msgs/Header header\nstring[] name\nfloat64[] position\n"),
-        ("std_msgs/Header", "builtin_interfaces/Time stamp\nstring frame_id\n"),
+        (
+            "sensor_msgs/JointState",
+            "std_msgs/Header header\nstring[] name\nfloat64[] position\n",
+        ),
+        (
+            "std_msgs/Header",
+            "builtin_interfaces/Time stamp\nstring frame_id\n",
+        ),
         ("builtin_interfaces/Time", "int32 sec\nuint32 nanosec\n"),
     ]);
     let asked = std::cell::RefCell::new(Vec::new());
@@ -397,15 +494,29 @@ fn resolver_supplies_missing_types_and_empty_root() {
     assert_eq!(s.types().len(), 3);
     assert_eq!(
         *asked.borrow(),
-        ["sensor_msgs/JointState", "std_msgs/Header", "builtin_interfaces/Time"]
+        [
+            "sensor_msgs/JointState",
+            "std_msgs/Header",
+            "builtin_interfaces/Time"
+        ]
     );
     // Text wins over the resolver; the resolver fills in only what is missing.
     asked.borrow_mut().clear();
-    let s = Schema::parse_with("pkg/R", "std_msgs/Header h\nint8 x\n", Dialect::Ros2, &resolver)
-        .unwrap_or_else(|e| panic!("{e}"));
+    let s = Schema::parse_with(
+        "pkg/R",
+        "std_msgs/Header h\nint8 x\n",
+        Dialect::Ros2,
+        &resolver,
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(s.root().fields().len(), 2);
     // A type the resolver does not know is still MissingType, asked once.
-    match Schema::parse_with("pkg/R", "pkg/Nope a\npkg/Nope b\n", Dialect::Ros2, &resolver) {
+    match Schema::parse_with(
+        "pkg/R",
+        "pkg/Nope a\npkg/Nope b\n",
+        Dialect::Ros2,
+        &resolver,
+    ) {
         Err(DefinitionError::MissingType { type_name, .. }) => assert_eq!(type_name, "pkg/Nope"),
         other => panic!("expected MissingType, got {:?}", other.map(|_| ())),
     }
@@ -425,7 +536,8 @@ impl TempDir {
     fn new(tag: &str) -> TempDir {
         static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
         let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let p = std::env::temp_dir().join(format!("quovla-rosmsg-{tag}-{}-{n}", std::process::id()));
+        let p =
+            std::env::temp_dir().join(format!("quovla-rosmsg-{tag}-{}-{n}", std::process::id()));
         let _ = std::fs::remove_dir_all(&p);
         std::fs::create_dir_all(&p).unwrap_or_else(|e| panic!("{e}"));
         TempDir(p)
@@ -449,9 +561,18 @@ impl Drop for TempDir {
 fn msg_path_lookup() {
     let a = TempDir::new("a");
     let b = TempDir::new("b");
-    a.write("sensor_msgs/msg/JointState.msg", "std_msgs/Header header\nfloat64[] position\n");
-    a.write("std_msgs/Header.msg", "builtin_interfaces/Time stamp\nstring frame_id\n");
-    b.write("install/builtin_interfaces/share/builtin_interfaces/msg/Time.msg", "int32 sec\nuint32 nanosec\n");
+    a.write(
+        "sensor_msgs/msg/JointState.msg",
+        "std_msgs/Header header\nfloat64[] position\n",
+    );
+    a.write(
+        "std_msgs/Header.msg",
+        "builtin_interfaces/Time stamp\nstring frame_id\n",
+    );
+    b.write(
+        "install/builtin_interfaces/share/builtin_interfaces/msg/Time.msg",
+        "int32 sec\nuint32 nanosec\n",
+    );
     // Too deep to be found (package dir 7 levels down).
     b.write("1/2/3/4/5/6/deep_pkg/msg/Deep.msg", "int32 x\n");
     // 6 levels down is found.
@@ -465,37 +586,90 @@ fn msg_path_lookup() {
     assert!(path.find("deep_pkg/Deep").is_none());
     assert!(path.find("../etc/passwd").is_none());
     assert!(path.find("nope/Nope").is_none());
-    let s = Schema::parse_with("sensor_msgs/JointState", "", Dialect::Ros2, &|t| path.lookup(t))
-        .unwrap_or_else(|e| panic!("{e}"));
+    let s = Schema::parse_with("sensor_msgs/JointState", "", Dialect::Ros2, &|t| {
+        path.lookup(t)
+    })
+    .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(s.types().len(), 3);
     assert_eq!(
-        s.get("builtin_interfaces/msg/Time").map(|t| t.fields().len()),
+        s.get("builtin_interfaces/msg/Time")
+            .map(|t| t.fields().len()),
         Some(2)
     );
 }
 
 #[test]
 fn path_types() {
-    let s = schema("geometry_msgs/PoseStamped", &ros1_pose_stamped(), Dialect::Ros1);
-    assert!(matches!(s.path_type(""), Ok(PathType::Message(m)) if m.name() == "geometry_msgs/PoseStamped"));
-    assert!(matches!(s.path_type("pose.position.x"), Ok(PathType::Primitive(Primitive::Float64))));
-    assert!(matches!(s.path_type("header.stamp"), Ok(PathType::Primitive(Primitive::Time))));
-    assert!(matches!(s.path_type("header.stamp.nsec"), Ok(PathType::Primitive(Primitive::UInt32))));
-    assert!(matches!(s.path_type("pose"), Ok(PathType::Message(m)) if m.name() == "geometry_msgs/Pose"));
+    let s = schema(
+        "geometry_msgs/PoseStamped",
+        &ros1_pose_stamped(),
+        Dialect::Ros1,
+    );
+    assert!(
+        matches!(s.path_type(""), Ok(PathType::Message(m)) if m.name() == "geometry_msgs/PoseStamped")
+    );
+    assert!(matches!(
+        s.path_type("pose.position.x"),
+        Ok(PathType::Primitive(Primitive::Float64))
+    ));
+    assert!(matches!(
+        s.path_type("header.stamp"),
+        Ok(PathType::Primitive(Primitive::Time))
+    ));
+    assert!(matches!(
+        s.path_type("header.stamp.nsec"),
+        Ok(PathType::Primitive(Primitive::UInt32))
+    ));
+    assert!(
+        matches!(s.path_type("pose"), Ok(PathType::Message(m)) if m.name() == "geometry_msgs/Pose")
+    );
     match s.path_type("pose.position.w") {
-        Err(PathError::NoSuchField { field, type_name, .. }) => {
-            assert_eq!((field.as_str(), type_name.as_str()), ("w", "geometry_msgs/Point"))
+        Err(PathError::NoSuchField {
+            field, type_name, ..
+        }) => {
+            assert_eq!(
+                (field.as_str(), type_name.as_str()),
+                ("w", "geometry_msgs/Point")
+            )
         }
         other => panic!("{other:?}"),
     }
-    assert!(matches!(s.path_type("pose[0]"), Err(PathError::WrongKind { prefix, .. }) if prefix == "pose"));
-    assert!(matches!(s.path_type("pose..x"), Err(PathError::Malformed { .. })));
+    assert!(
+        matches!(s.path_type("pose[0]"), Err(PathError::WrongKind { prefix, .. }) if prefix == "pose")
+    );
+    assert!(matches!(
+        s.path_type("pose..x"),
+        Err(PathError::Malformed { .. })
+    ));
 
-    let s = schema("p/A", "float64[3] f\nstring[] names\np/B[] bs\n================\nMSG: p/B\nint8 v\n", Dialect::Ros2);
+    let s = schema(
+        "p/A",
+        "float64[3] f\nstring[] names\np/B[] bs\n================\nMSG: p/B\nint8 v\n",
+        Dialect::Ros2,
+    );
     assert!(matches!(s.path_type("f"), Ok(PathType::Array(f)) if f.name == "f"));
-    assert!(matches!(s.path_type("f[2]"), Ok(PathType::Primitive(Primitive::Float64))));
-    assert!(matches!(s.path_type("f[3]"), Err(PathError::OutOfRange { index: 3, len: 3, .. })));
-    assert!(matches!(s.path_type("names[100]"), Ok(PathType::Primitive(Primitive::String))));
-    assert!(matches!(s.path_type("bs[4].v"), Ok(PathType::Primitive(Primitive::Int8))));
-    assert!(matches!(s.path_type("bs.v"), Err(PathError::WrongKind { .. })));
+    assert!(matches!(
+        s.path_type("f[2]"),
+        Ok(PathType::Primitive(Primitive::Float64))
+    ));
+    assert!(matches!(
+        s.path_type("f[3]"),
+        Err(PathError::OutOfRange {
+            index: 3,
+            len: 3,
+            ..
+        })
+    ));
+    assert!(matches!(
+        s.path_type("names[100]"),
+        Ok(PathType::Primitive(Primitive::String))
+    ));
+    assert!(matches!(
+        s.path_type("bs[4].v"),
+        Ok(PathType::Primitive(Primitive::Int8))
+    ));
+    assert!(matches!(
+        s.path_type("bs.v"),
+        Err(PathError::WrongKind { .. })
+    ));
 }

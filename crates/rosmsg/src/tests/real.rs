@@ -7,7 +7,8 @@ use super::util::{decode, hex, json, schema, str_at, Writer};
 use super::vectors;
 use crate::{Dialect, Value, WireEncoding};
 
-const SEP: &str = "================================================================================";
+const SEP: &str =
+    "================================================================================";
 
 const JOINT_STATE_MSG: &str = "\
 # This is a message that holds data to describe the state of a set of torque controlled joints.
@@ -210,10 +211,16 @@ fn check_joint_state(v: &Value<'_>, ros1: bool) {
         assert_eq!(v.path("header.seq").and_then(|x| x.as_u64()), Some(99));
         assert_eq!(
             v.path("header.stamp").map(|x| x.into_owned()),
-            Some(Value::Time { sec: 1_700_000_123, nsec: 456_789_000 })
+            Some(Value::Time {
+                sec: 1_700_000_123,
+                nsec: 456_789_000
+            })
         );
     } else {
-        assert_eq!(v.path("header.stamp.sec").map(|x| x.into_owned()), Some(Value::I32(1_700_000_123)));
+        assert_eq!(
+            v.path("header.stamp.sec").map(|x| x.into_owned()),
+            Some(Value::I32(1_700_000_123))
+        );
         assert_eq!(
             v.path("header.stamp.nanosec").map(|x| x.into_owned()),
             Some(Value::U32(456_789_000))
@@ -228,19 +235,39 @@ fn check_joint_state(v: &Value<'_>, ros1: bool) {
     assert_eq!(names, JOINTS);
     for (k, field) in ["position", "velocity", "effort"].into_iter().enumerate() {
         let want: Vec<f64> = (0..7).map(|j| (k * 10 + j) as f64 + 0.25).collect();
-        assert_eq!(v.field(field), Some(&Value::F64Array(want.clone())), "{field}");
-        assert_eq!(v.path(&format!("{field}[6]")).and_then(|x| x.as_f64()), Some(want[6]));
+        assert_eq!(
+            v.field(field),
+            Some(&Value::F64Array(want.clone())),
+            "{field}"
+        );
+        assert_eq!(
+            v.path(&format!("{field}[6]")).and_then(|x| x.as_f64()),
+            Some(want[6])
+        );
     }
 }
 
 #[test]
 fn joint_state_ros2_full_text() {
-    let s = schema("sensor_msgs/msg/JointState", &joint_state_ros2(), Dialect::Ros2);
+    let s = schema(
+        "sensor_msgs/msg/JointState",
+        &joint_state_ros2(),
+        Dialect::Ros2,
+    );
     let names: Vec<&str> = s.types().iter().map(|t| t.name()).collect();
-    assert_eq!(names, ["sensor_msgs/JointState", "std_msgs/Header", "builtin_interfaces/Time"]);
+    assert_eq!(
+        names,
+        [
+            "sensor_msgs/JointState",
+            "std_msgs/Header",
+            "builtin_interfaces/Time"
+        ]
+    );
     for be in [false, true] {
         let payload = joint_state_cdr(be);
-        let (v, used) = s.decode_prefix(&payload, WireEncoding::Cdr).unwrap_or_else(|e| panic!("{e}"));
+        let (v, used) = s
+            .decode_prefix(&payload, WireEncoding::Cdr)
+            .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(used, payload.len());
         check_joint_state(&v, false);
     }
@@ -264,7 +291,11 @@ fn joint_state_ros1_full_text() {
     let s = schema("sensor_msgs/JointState", &joint_state_ros1(), Dialect::Ros1);
     assert_eq!(s.get("std_msgs/Header").map(|t| t.fields().len()), Some(3));
     let mut w = Writer::ros1();
-    w.u32(99).u32(1_700_000_123).u32(456_789_000).str("base_link").u32(7);
+    w.u32(99)
+        .u32(1_700_000_123)
+        .u32(456_789_000)
+        .str("base_link")
+        .u32(7);
     for n in JOINTS {
         w.str(n);
     }
@@ -275,11 +306,16 @@ fn joint_state_ros1_full_text() {
         }
     }
     let payload = w.done();
-    let (v, used) = s.decode_prefix(&payload, WireEncoding::Ros1).unwrap_or_else(|e| panic!("{e}"));
+    let (v, used) = s
+        .decode_prefix(&payload, WireEncoding::Ros1)
+        .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(used, payload.len());
     check_joint_state(&v, true);
     let j = json(&v);
-    assert_eq!(j["header"]["stamp"], json!({"sec": 1_700_000_123, "nsec": 456_789_000}));
+    assert_eq!(
+        j["header"]["stamp"],
+        json!({"sec": 1_700_000_123, "nsec": 456_789_000})
+    );
 }
 
 #[test]
@@ -289,22 +325,42 @@ fn image_ros2_full_text_zero_copy() {
     let pixels: Vec<u8> = (0..(h * wd * 3)).map(|i| (i % 251) as u8).collect();
     for be in [false, true] {
         let mut w = Writer::cdr(be);
-        w.i32(10).u32(20).str("camera").u32(h).u32(wd).str("rgb8").u8(0).u32(wd * 3);
+        w.i32(10)
+            .u32(20)
+            .str("camera")
+            .u32(h)
+            .u32(wd)
+            .str("rgb8")
+            .u8(0)
+            .u32(wd * 3);
         w.u32(pixels.len() as u32).bytes(&pixels);
         let payload = w.done();
         let v = decode(&s, &payload, WireEncoding::Cdr);
         assert_eq!(v.path("height").and_then(|x| x.as_u64()), Some(480));
         assert_eq!(v.path("width").and_then(|x| x.as_u64()), Some(640));
         assert_eq!(str_at(&v, "encoding"), "rgb8");
-        assert_eq!(v.path("is_bigendian").map(|x| x.into_owned()), Some(Value::U8(0)));
+        assert_eq!(
+            v.path("is_bigendian").map(|x| x.into_owned()),
+            Some(Value::U8(0))
+        );
         assert_eq!(v.path("step").and_then(|x| x.as_u64()), Some(1920));
         assert_eq!(str_at(&v, "header.frame_id"), "camera");
-        let data = v.field("data").and_then(|d| d.as_bytes()).unwrap_or_default();
+        let data = v
+            .field("data")
+            .and_then(|d| d.as_bytes())
+            .unwrap_or_default();
         assert_eq!(data, &pixels[..]);
         // Borrowed from the payload, not copied.
-        assert_eq!(data.as_ptr(), payload[payload.len() - pixels.len()..].as_ptr());
+        assert_eq!(
+            data.as_ptr(),
+            payload[payload.len() - pixels.len()..].as_ptr()
+        );
         let j = serde_json::to_string(&v).unwrap_or_default();
-        assert!(j.contains(r#""data":{"base64":"AAECAwQF"#), "{}", &j[..200.min(j.len())]);
+        assert!(
+            j.contains(r#""data":{"base64":"AAECAwQF"#),
+            "{}",
+            &j[..200.min(j.len())]
+        );
     }
     let recorded = hex(
         "00010000fc6e44680058512b0b000000746573745f6672616d650000e001000080020000050000007267623800\
@@ -328,7 +384,9 @@ fn tf_message_ros1_and_ros2() {
          00000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000\
          f03f",
     );
-    let (v, used) = s.decode_prefix(&recorded, WireEncoding::Ros1).unwrap_or_else(|e| panic!("{e}"));
+    let (v, used) = s
+        .decode_prefix(&recorded, WireEncoding::Ros1)
+        .unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(used, recorded.len());
     assert_eq!(
         json(&v),
@@ -343,14 +401,32 @@ fn tf_message_ros1_and_ros2() {
     for (i, child) in ["a", "bb"].iter().enumerate() {
         let i = i as u32;
         w.u32(i).u32(100 + i).u32(200 + i).str("world").str(child);
-        w.f64(1.0).f64(2.0).f64(f64::from(i)).f64(0.0).f64(0.0).f64(0.5).f64(0.5);
+        w.f64(1.0)
+            .f64(2.0)
+            .f64(f64::from(i))
+            .f64(0.0)
+            .f64(0.0)
+            .f64(0.5)
+            .f64(0.5);
     }
     let payload = w.done();
     let v = decode(&s, &payload, WireEncoding::Ros1);
     assert_eq!(str_at(&v, "transforms[1].child_frame_id"), "bb");
-    assert_eq!(v.path("transforms[1].header.stamp.sec").and_then(|x| x.as_u64()), Some(101));
-    assert_eq!(v.path("transforms[1].transform.translation.z").and_then(|x| x.as_f64()), Some(1.0));
-    assert_eq!(v.path("transforms[0].transform.rotation.w").and_then(|x| x.as_f64()), Some(0.5));
+    assert_eq!(
+        v.path("transforms[1].header.stamp.sec")
+            .and_then(|x| x.as_u64()),
+        Some(101)
+    );
+    assert_eq!(
+        v.path("transforms[1].transform.translation.z")
+            .and_then(|x| x.as_f64()),
+        Some(1.0)
+    );
+    assert_eq!(
+        v.path("transforms[0].transform.rotation.w")
+            .and_then(|x| x.as_f64()),
+        Some(0.5)
+    );
 
     let s = schema("tf2_msgs/msg/TFMessage", &tf_message_ros2(), Dialect::Ros2);
     let recorded = hex(
@@ -373,7 +449,11 @@ fn parse_json(s: &str) -> serde_json::Value {
 
 #[test]
 fn test_msgs_cdr_edge_cases() {
-    let s = schema("test_msgs/msg/BasicTypes", vectors::BASIC_DEF, Dialect::Ros2);
+    let s = schema(
+        "test_msgs/msg/BasicTypes",
+        vectors::BASIC_DEF,
+        Dialect::Ros2,
+    );
     let p = hex(vectors::BASIC_PAYLOAD);
     let v = decode(&s, &p, WireEncoding::Cdr);
     assert_eq!(json(&v), parse_json(vectors::BASIC_EXPECTED));
@@ -381,16 +461,22 @@ fn test_msgs_cdr_edge_cases() {
 
     let s = schema("test_msgs/msg/Arrays", vectors::ARRAYS_DEF, Dialect::Ros2);
     // Constants-only type: an empty struct (one dummy byte each on the wire).
-    let constants = s.get("test_msgs/Constants").unwrap_or_else(|| panic!("no Constants"));
+    let constants = s
+        .get("test_msgs/Constants")
+        .unwrap_or_else(|| panic!("no Constants"));
     assert!(constants.fields().is_empty());
     assert_eq!(constants.constants().len(), 13);
     assert_eq!(
-        s.get("test_msgs/Defaults").and_then(|t| t.field("int8_value")).and_then(|f| f.default.clone()),
+        s.get("test_msgs/Defaults")
+            .and_then(|t| t.field("int8_value"))
+            .and_then(|f| f.default.clone()),
         Some("-50".to_owned())
     );
     let payload = hex(&vectors::ARRAYS_PAYLOAD.concat());
     assert_eq!(payload.len(), 696);
-    let (v, used) = s.decode_prefix(&payload, WireEncoding::Cdr).unwrap_or_else(|e| panic!("{e}"));
+    let (v, used) = s
+        .decode_prefix(&payload, WireEncoding::Cdr)
+        .unwrap_or_else(|e| panic!("{e}"));
     // Only CDR end padding may remain.
     assert!(payload.len() - used < 4, "{used} of {}", payload.len());
     let got = json(&v);
@@ -402,8 +488,21 @@ fn test_msgs_cdr_edge_cases() {
         }
     }
     assert_eq!(got, want);
-    assert_eq!(v.path("string_values_default[2]").and_then(|x| x.as_str().map(str::to_owned)), Some("min value".into()));
-    assert_eq!(v.path("uint64_values_default[2]").and_then(|x| x.as_u64()), Some(u64::MAX));
-    assert_eq!(v.path("int64_values_default[2]").and_then(|x| x.as_i64()), Some(i64::MIN));
-    assert_eq!(v.path("alignment_check").map(|x| x.into_owned()), Some(Value::I32(0)));
+    assert_eq!(
+        v.path("string_values_default[2]")
+            .and_then(|x| x.as_str().map(str::to_owned)),
+        Some("min value".into())
+    );
+    assert_eq!(
+        v.path("uint64_values_default[2]").and_then(|x| x.as_u64()),
+        Some(u64::MAX)
+    );
+    assert_eq!(
+        v.path("int64_values_default[2]").and_then(|x| x.as_i64()),
+        Some(i64::MIN)
+    );
+    assert_eq!(
+        v.path("alignment_check").map(|x| x.into_owned()),
+        Some(Value::I32(0))
+    );
 }

@@ -16,7 +16,10 @@ fn samples_dir() -> Option<PathBuf> {
     if dir.is_dir() {
         Some(dir)
     } else {
-        eprintln!("note: {} is absent; skipping sample-log tests", dir.display());
+        eprintln!(
+            "note: {} is absent; skipping sample-log tests",
+            dir.display()
+        );
         None
     }
 }
@@ -116,7 +119,10 @@ fn mcap_messages(bytes: &[u8]) -> Vec<Msg> {
                     let compression = c.str()?;
                     let n = usize::try_from(c.u64()?).ok()?;
                     let inner = c.take(n)?;
-                    assert_eq!(compression, "", "test walker reads uncompressed chunks only");
+                    assert_eq!(
+                        compression, "",
+                        "test walker reads uncompressed chunks only"
+                    );
                     walk(inner, schemas, channels, out)?;
                 }
                 _ => {}
@@ -124,7 +130,9 @@ fn mcap_messages(bytes: &[u8]) -> Vec<Msg> {
         }
         Some(())
     }
-    let body = bytes.get(8..bytes.len().saturating_sub(8)).unwrap_or_default();
+    let body = bytes
+        .get(8..bytes.len().saturating_sub(8))
+        .unwrap_or_default();
     walk(body, &mut schemas, &mut channels, &mut out);
     out
 }
@@ -137,7 +145,10 @@ fn bag_fields(h: &[u8]) -> HashMap<String, Vec<u8>> {
         let Some(n) = r.u32() else { break };
         let Some(f) = r.take(n as usize) else { break };
         if let Some(eq) = f.iter().position(|&b| b == b'=') {
-            out.insert(String::from_utf8_lossy(&f[..eq]).into_owned(), f[eq + 1..].to_vec());
+            out.insert(
+                String::from_utf8_lossy(&f[..eq]).into_owned(),
+                f[eq + 1..].to_vec(),
+            );
         }
     }
     out
@@ -159,11 +170,16 @@ fn bag_messages(bytes: &[u8]) -> Vec<Msg> {
             let dl = r.u32()? as usize;
             let data = r.take(dl)?;
             let text = |m: &HashMap<String, Vec<u8>>, k: &str| {
-                String::from_utf8_lossy(m.get(k).map(Vec::as_slice).unwrap_or_default()).into_owned()
+                String::from_utf8_lossy(m.get(k).map(Vec::as_slice).unwrap_or_default())
+                    .into_owned()
             };
             match header.get("op").and_then(|o| o.first()) {
                 Some(0x05) => {
-                    assert_eq!(text(&header, "compression"), "none", "uncompressed chunks only");
+                    assert_eq!(
+                        text(&header, "compression"),
+                        "none",
+                        "uncompressed chunks only"
+                    );
                     walk(data, conns, out)?;
                 }
                 Some(0x07) => {
@@ -171,7 +187,11 @@ fn bag_messages(bytes: &[u8]) -> Vec<Msg> {
                     let d = bag_fields(data);
                     conns.insert(
                         id,
-                        (text(&d, "type"), text(&d, "message_definition"), text(&header, "topic")),
+                        (
+                            text(&d, "type"),
+                            text(&d, "message_definition"),
+                            text(&header, "topic"),
+                        ),
                     );
                 }
                 Some(0x02) => {
@@ -228,7 +248,10 @@ fn sample_mcap_ros1_profile() {
     assert_eq!(msgs.len(), 826);
     let first = decode_all("uncompressed.mcap", &msgs);
     let tf = &first["/tf"];
-    assert_eq!(tf["transforms"][0]["header"]["stamp"], serde_json::json!({"sec": 1490149580, "nsec": 117017840}));
+    assert_eq!(
+        tf["transforms"][0]["header"]["stamp"],
+        serde_json::json!({"sec": 1490149580, "nsec": 117017840})
+    );
     assert_eq!(tf["transforms"][0]["child_frame_id"], "radar");
     assert_eq!(tf["transforms"][0]["transform"]["translation"]["x"], 3.835);
     assert!(first["/diagnostics"]["status"].is_array());
@@ -237,16 +260,23 @@ fn sample_mcap_ros1_profile() {
 #[test]
 fn sample_mcap_ros2_profile() {
     let Some(dir) = samples_dir() else { return };
-    let msgs = mcap_messages(&read(&dir.join("rosbags-rs/test_bag_mcap/test_bag_mcap.mcap")));
+    let msgs = mcap_messages(&read(
+        &dir.join("rosbags-rs/test_bag_mcap/test_bag_mcap.mcap"),
+    ));
     assert_eq!(msgs.len(), 188);
     let first = decode_all("test_bag_mcap.mcap", &msgs);
     assert_eq!(first.len(), 94);
     let js = &first["/test/sensor_msgs/joint_state"];
-    assert_eq!(js["name"], serde_json::json!(["joint1", "joint2", "joint3"]));
+    assert_eq!(
+        js["name"],
+        serde_json::json!(["joint1", "joint2", "joint3"])
+    );
     assert_eq!(js["position"], serde_json::json!([0.1, 0.2, 0.3]));
     assert_eq!(first["/test/std_msgs/empty"], serde_json::json!({}));
 
-    let msgs = mcap_messages(&read(&dir.join("rosbag2/rosbag2_tests/resources/mcap/cdr_test/cdr_test_0.mcap")));
+    let msgs = mcap_messages(&read(
+        &dir.join("rosbag2/rosbag2_tests/resources/mcap/cdr_test/cdr_test_0.mcap"),
+    ));
     assert_eq!(msgs.len(), 7);
     let first = decode_all("cdr_test_0.mcap", &msgs);
     assert_eq!(first["/test_topic"]["int32_value"], 123);
@@ -266,7 +296,10 @@ fn sample_ros1_bag() {
     let pose = &first["/turtle1/pose"];
     assert_eq!(pose["x"].as_f64().map(|x| x as f32), Some(5.544_444_6_f32));
     assert_eq!(first["/rosout"]["msg"], "Subscribing to /rosout");
-    assert_eq!(first["/rosout"]["header"]["stamp"], serde_json::json!({"sec": 1396293887, "nsec": 843869098}));
+    assert_eq!(
+        first["/rosout"]["header"]["stamp"],
+        serde_json::json!({"sec": 1396293887, "nsec": 843869098})
+    );
     assert_eq!(first["/rosout"]["topics"], serde_json::json!(["/rosout"]));
 }
 
@@ -278,10 +311,14 @@ fn close(a: &serde_json::Value, b: &serde_json::Value) -> bool {
             (Some(x), Some(y)) => x == y || (x - y).abs() <= 1e-12 * x.abs().max(y.abs()),
             _ => false,
         },
-        (J::Array(x), J::Array(y)) => x.len() == y.len() && x.iter().zip(y).all(|(a, b)| close(a, b)),
+        (J::Array(x), J::Array(y)) => {
+            x.len() == y.len() && x.iter().zip(y).all(|(a, b)| close(a, b))
+        }
         (J::Object(x), J::Object(y)) => {
             x.len() == y.len()
-                && x.iter().zip(y.iter()).all(|((ka, va), (kb, vb))| ka == kb && close(va, vb))
+                && x.iter()
+                    .zip(y.iter())
+                    .all(|((ka, va), (kb, vb))| ka == kb && close(va, vb))
         }
         _ => a == b,
     }
@@ -302,21 +339,23 @@ fn xcheck_against_rosbags() {
         let rec: serde_json::Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}"));
         let field = |k: &str| rec[k].as_str().unwrap_or_default().to_owned();
         let dialect = Dialect::from_encoding(&field("dialect")).unwrap_or_else(|e| panic!("{e}"));
-        let enc = WireEncoding::from_message_encoding(&field("encoding")).unwrap_or_else(|e| panic!("{e}"));
+        let enc = WireEncoding::from_message_encoding(&field("encoding"))
+            .unwrap_or_else(|e| panic!("{e}"));
         let payload = super::util::hex(&field("payload"));
         let who = format!("{} {}", field("log"), field("type"));
-        let got: Result<(Value<'_>, usize), String> = Schema::parse(&field("type"), &field("definition"), dialect)
-            .map_err(|e| e.to_string())
-            .and_then(|s| {
-                s.decode_prefix(&payload, enc)
-                    .map(|(v, n)| (v, n))
-                    .map_err(|e| e.to_string())
-            });
+        let got: Result<(Value<'_>, usize), String> =
+            Schema::parse(&field("type"), &field("definition"), dialect)
+                .map_err(|e| e.to_string())
+                .and_then(|s| s.decode_prefix(&payload, enc).map_err(|e| e.to_string()));
         let expected = &rec["expected"];
         if expected.get("error").is_some() && expected.as_object().map(|o| o.len()) == Some(1) {
             refused_by_rosbags += 1;
             let note = match &got {
-                Ok((_, used)) => format!("we decode it, leaving {} of {} bytes", payload.len() - used, payload.len()),
+                Ok((_, used)) => format!(
+                    "we decode it, leaving {} of {} bytes",
+                    payload.len() - used,
+                    payload.len()
+                ),
                 Err(e) => format!("we refuse too: {e}"),
             };
             eprintln!("rosbags refused {who} ({}); {note}", expected["error"]);
@@ -334,7 +373,10 @@ fn xcheck_against_rosbags() {
             Err(e) => mismatches.push(format!("{who}: {e}")),
         }
     }
-    eprintln!("xcheck: {same} identical, {refused_by_rosbags} refused by rosbags, {} mismatches", mismatches.len());
+    eprintln!(
+        "xcheck: {same} identical, {refused_by_rosbags} refused by rosbags, {} mismatches",
+        mismatches.len()
+    );
     assert!(mismatches.is_empty(), "{}", mismatches.join("\n"));
     assert!(same > 0);
 }

@@ -44,7 +44,7 @@ impl Writer {
 
     pub fn align(&mut self, n: usize) -> &mut Self {
         if self.cdr {
-            while (self.buf.len() - 4) % n != 0 {
+            while !(self.buf.len() - 4).is_multiple_of(n) {
                 self.buf.push(0);
             }
         }
@@ -146,9 +146,12 @@ pub fn f64_at(v: &Value<'_>, path: &str) -> f64 {
     }
 }
 
-pub fn str_at<'v>(v: &'v Value<'_>, path: &str) -> String {
+pub fn str_at(v: &Value<'_>, path: &str) -> String {
     match v.path(path) {
-        Some(x) => x.as_str().map(str::to_owned).unwrap_or_else(|| panic!("{path} not a string")),
+        Some(x) => x
+            .as_str()
+            .map(str::to_owned)
+            .unwrap_or_else(|| panic!("{path} not a string")),
         None => panic!("no value at {path}"),
     }
 }
