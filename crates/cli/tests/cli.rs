@@ -2,6 +2,8 @@
 //! the JSON contracts of DESIGN §2, topic filters, and `--msg-path` for bags without
 //! definitions.
 
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 

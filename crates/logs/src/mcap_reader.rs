@@ -738,24 +738,21 @@ impl BatchSource<Message, LogError> for SegmentBatches<'_> {
                         match mcap::parse_record(opcode, data)
                             .map_err(|e| log.mcap_error(segment.offset, "record in chunk", e))?
                         {
-                            mcap::records::Record::Schema { header, data } => {
-                                if !self.registry.schemas.contains_key(&header.id) {
-                                    self.registry.add_schema(
-                                        header.id,
-                                        header.name,
-                                        header.encoding,
-                                        &data,
-                                    );
-                                }
+                            mcap::records::Record::Schema { header, data }
+                                if !self.registry.schemas.contains_key(&header.id) =>
+                            {
+                                self.registry.add_schema(
+                                    header.id,
+                                    header.name,
+                                    header.encoding,
+                                    &data,
+                                );
                             }
-                            mcap::records::Record::Channel(channel) => {
-                                if !self.registry.channels.contains_key(&channel.id) {
-                                    self.registry.add_channel(
-                                        &log.path,
-                                        segment.offset,
-                                        channel,
-                                    )?;
-                                }
+                            mcap::records::Record::Channel(channel)
+                                if !self.registry.channels.contains_key(&channel.id) =>
+                            {
+                                self.registry
+                                    .add_channel(&log.path, segment.offset, channel)?;
                             }
                             _ => {}
                         }

@@ -3,6 +3,8 @@
 //! right extension, broken bag folders. Each must give a clear error or an honest partial read:
 //! no panic, no hang, and never more messages than the intact file holds.
 
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
+
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 

@@ -2,6 +2,8 @@
 //! (Python `mcap`, `rosbags`, `sqlite3`) report in `expected.json`: topics, types, counts, first
 //! and last log times exactly; files listed with an error must fail, not succeed silently.
 
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 

@@ -80,8 +80,9 @@ pub enum DecodeError {
         /// Bytes left in the payload at `offset`.
         available: usize,
     },
-    /// A length or element count read from the payload cannot fit in the bytes that are left.
-    /// Checked before anything is allocated.
+    /// A length or element count (read from the payload, or a fixed array size from the
+    /// definition) cannot fit in the bytes that are left. Checked before anything is
+    /// allocated.
     #[error(
         "{} at offset {offset}: length {length} needs at least {needed} bytes, only {available} left",
         show_path(path)
@@ -98,8 +99,9 @@ pub enum DecodeError {
         /// Bytes left in the payload at `offset`.
         available: usize,
     },
-    /// The message would expand to far more values than its size can justify (definitions
-    /// made of many zero-size parts); refused to bound memory and time.
+    /// The message would expand to far more values than its size can justify: 8 per payload
+    /// byte plus 65 536. Only definitions built of zero-size parts (empty ROS1 messages,
+    /// `T[0]` arrays) reach it; refused to bound memory and time.
     #[error(
         "{} at offset {offset}: message expands to more than {limit} values",
         show_path(path)

@@ -54,6 +54,8 @@ pub(crate) fn parse_sections(
     };
     // After a separator line the next meaningful line must be the `MSG:` header.
     let mut want_header = false;
+    // Some editors write a byte-order mark; it is not part of the first type name.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     for (idx, line) in text.lines().enumerate() {
         let line_no = idx + 1;
         let trimmed = line.trim();

@@ -556,3 +556,11 @@ fn accessors() {
         ["position", "f", "ints", "big", "ok", "name", "subs"]
     );
 }
+
+#[test]
+fn shared_across_threads() {
+    fn send_sync<T: Send + Sync>() {}
+    send_sync::<crate::Schema>();
+    send_sync::<Value<'static>>();
+    send_sync::<crate::MsgPath>();
+}

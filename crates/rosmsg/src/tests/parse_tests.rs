@@ -673,3 +673,9 @@ fn path_types() {
         Err(PathError::WrongKind { .. })
     ));
 }
+
+#[test]
+fn byte_order_mark_is_ignored() {
+    let s = schema("pkg/B", "\u{feff}int32 a\n", Dialect::Ros2);
+    assert_eq!(s.root().fields()[0].name, "a");
+}

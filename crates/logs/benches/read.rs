@@ -1,0 +1,260 @@
+//! Ingest throughput: read (and decode) a whole log with `quovla-logs`, or only
+//! zstd-decompress the chunks of an MCAP file as a floor to compare with.
+//!
+//! ```text
+//! cargo bench -p quovla-logs --bench read -- decode    PATH   # open + messages() + Decoder::decode + walk
+//! cargo bench -p quovla-logs --bench read -- read      PATH   # open + messages(), payload lengths only
+//! cargo bench -p quovla-logs --bench read -- bare-zstd PATH   # MCAP chunk records, zstd only
+//! ```
+//!
+//! Prints one JSON line: `{"tool", "mode", "path", "bytes", "messages", "seconds", ...}`.
+//! `bytes` is the size on disk (all files of a ROS2 bag folder); `seconds` is wall time from
+//! before `open` to after the last message (process start and exit are not included).
+//!
+//! What "decode" touches, so that nothing is optimized away and the Python peers
+//! (`bench/py_read.py`) can do the same work: every field of every message is visited; numbers
+//! (also every element of numeric arrays, and ROS1 time/duration sec + nsec) are summed as
+//! `f64`, strings add their byte length, byte arrays (`uint8[]`, e.g. `Image.data`) add their
+//! length only (they stay borrowed slices of the payload, as Python keeps them as `bytes` /
+//! `ndarray` without looking at the pixels).
+
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::Path;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use quovla_logs::Value;
+
+/// Sums kept by the walk over decoded values.
+#[derive(Default)]
+struct Touch {
+    sum: f64,
+    len: u64,
+    fields: u64,
+}
+
+impl Touch {
+    fn walk(&mut self, value: &Value<'_>) {
+        self.fields += 1;
+        match value {
+            Value::Bool(b) => self.sum += f64::from(u8::from(*b)),
+            Value::I8(x) => self.sum += f64::from(*x),
+            Value::U8(x) => self.sum += f64::from(*x),
+            Value::I16(x) => self.sum += f64::from(*x),
+            Value::U16(x) => self.sum += f64::from(*x),
+            Value::I32(x) => self.sum += f64::from(*x),
+            Value::U32(x) => self.sum += f64::from(*x),
+            Value::I64(x) => self.sum += *x as f64,
+            Value::U64(x) => self.sum += *x as f64,
+            Value::F32(x) => self.sum += f64::from(*x),
+            Value::F64(x) => self.sum += *x,
+            Value::String(s) => self.len += s.len() as u64,
+            Value::Time { sec, nsec } => self.sum += f64::from(*sec) + f64::from(*nsec),
+            Value::Duration { sec, nsec } => self.sum += f64::from(*sec) + f64::from(*nsec),
+            Value::Bytes(b) => self.len += b.len() as u64,
+            Value::BoolArray(v) => {
+                self.sum += v.iter().map(|&b| f64::from(u8::from(b))).sum::<f64>()
+            }
+            Value::I8Array(v) => self.sum += v.iter().map(|&x| f64::from(x)).sum::<f64>(),
+            Value::I16Array(v) => self.sum += v.iter().map(|&x| f64::from(x)).sum::<f64>(),
+            Value::U16Array(v) => self.sum += v.iter().map(|&x| f64::from(x)).sum::<f64>(),
+            Value::I32Array(v) => self.sum += v.iter().map(|&x| f64::from(x)).sum::<f64>(),
+            Value::U32Array(v) => self.sum += v.iter().map(|&x| f64::from(x)).sum::<f64>(),
+            Value::I64Array(v) => self.sum += v.iter().map(|&x| x as f64).sum::<f64>(),
+            Value::U64Array(v) => self.sum += v.iter().map(|&x| x as f64).sum::<f64>(),
+            Value::F32Array(v) => self.sum += v.iter().map(|&x| f64::from(x)).sum::<f64>(),
+            Value::F64Array(v) => self.sum += v.iter().sum::<f64>(),
+            Value::Array(items) => items.iter().for_each(|item| self.walk(item)),
+            Value::Message(m) => m.values().iter().for_each(|item| self.walk(item)),
+        }
+    }
+}
+
+/// Size on disk: the file, or every file under a folder (a ROS2 bag).
+fn disk_bytes(path: &Path) -> u64 {
+    let Ok(meta) = std::fs::metadata(path) else {
+        return 0;
+    };
+    if !meta.is_dir() {
+        return meta.len();
+    }
+    std::fs::read_dir(path)
+        .map(|entries| {
+            entries
+                .filter_map(Result::ok)
+                .map(|e| disk_bytes(&e.path()))
+                .sum()
+        })
+        .unwrap_or(0)
+}
+
+fn json_str(s: &str) -> String {
+    let mut out = String::with_capacity(s.len() + 2);
+    out.push('"');
+    for c in s.chars() {
+        match c {
+            '"' => out.push_str("\\\""),
+            '\\' => out.push_str("\\\\"),
+            c if (c as u32) < 0x20 => out.push_str(&format!("\\u{:04x}", c as u32)),
+            c => out.push(c),
+        }
+    }
+    out.push('"');
+    out
+}
+
+type Fallible<T> = Result<T, Box<dyn std::error::Error>>;
+
+/// `decode` (`decode == true`) or `read`: the library path a converter takes.
+fn read_log(path: &Path, decode: bool) -> Fallible<String> {
+    let start = Instant::now();
+    let log = quovla_logs::open(path)?;
+    let mut decoder = quovla_logs::Decoder::new();
+    let mut touch = Touch::default();
+    let mut messages = 0u64;
+    let mut payload = 0u64;
+    for message in log.messages()? {
+        let message = message?;
+        messages += 1;
+        payload += message.data.len() as u64;
+        if decode {
+            let value = decoder.decode(&message)?;
+            touch.walk(&value);
+        }
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    Ok(format!(
+        "{{\"tool\":\"quovla-logs\",\"mode\":\"{}\",\"path\":{},\"format\":\"{}\",\"bytes\":{},\"messages\":{},\"seconds\":{:.6},\"payload_bytes\":{},\"sum\":{:e},\"len\":{},\"fields\":{}}}",
+        if decode { "decode" } else { "read" },
+        json_str(&path.display().to_string()),
+        log.format(),
+        disk_bytes(path),
+        messages,
+        seconds,
+        payload,
+        touch.sum,
+        touch.len,
+        touch.fields,
+    ))
+}
+
+fn le_u32(b: &[u8], at: usize) -> Fallible<u32> {
+    let s = b.get(at..at + 4).ok_or("chunk record too short")?;
+    Ok(u32::from_le_bytes(s.try_into()?))
+}
+
+fn le_u64(b: &[u8], at: usize) -> Fallible<u64> {
+    let s = b.get(at..at + 8).ok_or("chunk record too short")?;
+    Ok(u64::from_le_bytes(s.try_into()?))
+}
+
+/// The floor for MCAP: walk the file's records (from the start magic to the footer), read
+/// each chunk record into a reused buffer and zstd-decompress its records into another reused
+/// buffer. No CRC, no record parsing, no allocation per chunk once the buffers have grown.
+fn bare_zstd(path: &Path) -> Fallible<String> {
+    const OP_FOOTER: u8 = 0x02;
+    const OP_CHUNK: u8 = 0x06;
+    let start = Instant::now();
+    let mut file = File::open(path)?;
+    let file_len = file.metadata()?.len();
+    let mut offset = 8u64; // magic
+    file.seek(SeekFrom::Start(offset))?;
+    let mut body = Vec::new();
+    let mut out = Vec::new();
+    let mut decompressor = zstd::bulk::Decompressor::new()?;
+    let (mut chunks, mut compressed, mut decompressed) = (0u64, 0u64, 0u64);
+    let mut checksum = 0u64;
+    while offset + 9 <= file_len {
+        let mut prefix = [0u8; 9];
+        file.read_exact(&mut prefix)?;
+        let opcode = prefix[0];
+        let len = u64::from_le_bytes(prefix[1..9].try_into()?);
+        offset += 9 + len;
+        if opcode == OP_FOOTER {
+            break;
+        }
+        if opcode != OP_CHUNK {
+            file.seek(SeekFrom::Start(offset))?;
+            continue;
+        }
+        body.resize(usize::try_from(len)?, 0);
+        file.read_exact(&mut body)?;
+        // start(8) end(8) uncompressed_size(8) uncompressed_crc(4) compression(str) records(u64 + bytes)
+        let uncompressed_size = usize::try_from(le_u64(&body, 16)?)?;
+        let name_len = le_u32(&body, 28)? as usize;
+        let name = body
+            .get(32..32 + name_len)
+            .ok_or("chunk record too short")?;
+        let records_at = 32 + name_len;
+        let records_len = usize::try_from(le_u64(&body, records_at)?)?;
+        let records = body
+            .get(records_at + 8..records_at + 8 + records_len)
+            .ok_or("chunk record too short")?;
+        if name != b"zstd" {
+            return Err(format!(
+                "chunk at {} uses {:?}, not zstd",
+                offset - 9 - len,
+                String::from_utf8_lossy(name)
+            )
+            .into());
+        }
+        out.clear();
+        out.reserve(uncompressed_size);
+        let n = decompressor.decompress_to_buffer(records, &mut out)?;
+        if n != uncompressed_size {
+            return Err(format!("chunk decompressed to {n} bytes, not {uncompressed_size}").into());
+        }
+        checksum = checksum.wrapping_add(u64::from(out.last().copied().unwrap_or(0)));
+        chunks += 1;
+        compressed += records_len as u64;
+        decompressed += n as u64;
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    Ok(format!(
+        "{{\"tool\":\"bare-zstd\",\"mode\":\"bare-zstd\",\"path\":{},\"format\":\"mcap\",\"bytes\":{},\"messages\":0,\"seconds\":{:.6},\"chunks\":{},\"compressed_bytes\":{},\"decompressed_bytes\":{},\"checksum\":{}}}",
+        json_str(&path.display().to_string()),
+        file_len,
+        seconds,
+        chunks,
+        compressed,
+        decompressed,
+        checksum,
+    ))
+}
+
+fn main() -> ExitCode {
+    // `cargo bench` passes `--bench` to harness-less benches; ignore it and other flags.
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with("--"))
+        .collect();
+    let (mode, path) = match args.as_slice() {
+        [mode, path] => (mode.as_str(), Path::new(path)),
+        _ => {
+            eprintln!(
+                "usage: cargo bench -p quovla-logs --bench read -- decode|read|bare-zstd PATH"
+            );
+            return ExitCode::from(2);
+        }
+    };
+    let result = match mode {
+        "decode" => read_log(path, true),
+        "read" => read_log(path, false),
+        "bare-zstd" => bare_zstd(path),
+        other => {
+            eprintln!("unknown mode {other:?}: decode, read or bare-zstd");
+            return ExitCode::from(2);
+        }
+    };
+    match result {
+        Ok(line) => {
+            println!("{line}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {}: {e}", path.display());
+            ExitCode::FAILURE
+        }
+    }
+}
