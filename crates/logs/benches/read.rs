@@ -5,11 +5,17 @@
 //! cargo bench -p quovla-logs --bench read -- decode    PATH   # open + messages() + Decoder::decode + walk
 //! cargo bench -p quovla-logs --bench read -- read      PATH   # open + messages(), payload lengths only
 //! cargo bench -p quovla-logs --bench read -- bare-zstd PATH   # MCAP chunk records, zstd only
+//!   --min-seconds S   repeat whole passes (open included) until S seconds have gone by
+//!   --check-at N      also report the walk's checksum after exactly N messages
 //! ```
 //!
+//! (`cargo bench` runs it in `crates/logs`; relative paths not found there are taken from the
+//! workspace root.)
+//!
 //! Prints one JSON line: `{"tool", "mode", "path", "bytes", "messages", "seconds", ...}`.
-//! `bytes` is the size on disk (all files of a ROS2 bag folder); `seconds` is wall time from
-//! before `open` to after the last message (process start and exit are not included).
+//! `bytes` is the size on disk (all files of a ROS2 bag folder); `seconds` is the wall time of
+//! one pass, from before `open` to after the last message (process start and exit are not
+//! included; with several `passes`, their mean). `sum + len` is the checksum a peer compares.
 //!
 //! What "decode" touches, so that nothing is optimized away and the Python peers
 //! (`bench/py_read.py`) can do the same work: every field of every message is visited; numbers
@@ -20,7 +26,7 @@
 
 use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
@@ -106,36 +112,72 @@ fn json_str(s: &str) -> String {
 
 type Fallible<T> = Result<T, Box<dyn std::error::Error>>;
 
-/// `decode` (`decode == true`) or `read`: the library path a converter takes.
-fn read_log(path: &Path, decode: bool) -> Fallible<String> {
-    let start = Instant::now();
+/// What one pass over a log found.
+#[derive(Default)]
+struct Pass {
+    messages: u64,
+    payload: u64,
+    touch: Touch,
+    /// `touch.sum + touch.len` after exactly `check_at` messages (to compare with a peer that
+    /// read only that prefix).
+    check_at: Option<f64>,
+}
+
+/// One `decode` (`decode == true`) or `read` pass: the library path a converter takes.
+fn read_pass(path: &Path, decode: bool, check_at: u64) -> Fallible<(Pass, quovla_logs::LogFormat)> {
     let log = quovla_logs::open(path)?;
     let mut decoder = quovla_logs::Decoder::new();
-    let mut touch = Touch::default();
-    let mut messages = 0u64;
-    let mut payload = 0u64;
+    let mut pass = Pass::default();
     for message in log.messages()? {
         let message = message?;
-        messages += 1;
-        payload += message.data.len() as u64;
+        pass.messages += 1;
+        pass.payload += message.data.len() as u64;
         if decode {
             let value = decoder.decode(&message)?;
-            touch.walk(&value);
+            pass.touch.walk(&value);
+        }
+        if pass.messages == check_at {
+            pass.check_at = Some(pass.touch.sum + pass.touch.len as f64);
         }
     }
-    let seconds = start.elapsed().as_secs_f64();
+    Ok((pass, log.format()))
+}
+
+/// Passes over the log until `min_seconds` have gone by (at least one); reports the time of
+/// one pass (the mean).
+fn read_log(path: &Path, decode: bool, opts: &Opts) -> Fallible<String> {
+    let start = Instant::now();
+    let mut passes = 0u32;
+    let (pass, format) = loop {
+        let (pass, format) = read_pass(path, decode, opts.check_at)?;
+        passes += 1;
+        if start.elapsed().as_secs_f64() >= opts.min_seconds {
+            break (pass, format);
+        }
+    };
+    let seconds = start.elapsed().as_secs_f64() / f64::from(passes);
+    let check_at = pass
+        .check_at
+        .map_or("null".to_string(), |c| format!("{c:e}"));
     Ok(format!(
-        "{{\"tool\":\"quovla-logs\",\"mode\":\"{}\",\"path\":{},\"format\":\"{}\",\"bytes\":{},\"messages\":{},\"seconds\":{:.6},\"payload_bytes\":{},\"sum\":{:e},\"len\":{},\"fields\":{}}}",
+        "{{\"tool\":\"quovla-logs\",\"mode\":\"{}\",\"path\":{},\"format\":\"{}\",\"bytes\":{},\"messages\":{},\"seconds\":{:.6},\"passes\":{},\"payload_bytes\":{},\"sum\":{:e},\"len\":{},\"fields\":{},\"check_at\":{},\"check_at_messages\":{}}}",
         if decode { "decode" } else { "read" },
         json_str(&path.display().to_string()),
-        log.format(),
+        format,
         disk_bytes(path),
-        messages,
+        pass.messages,
         seconds,
-        payload,
-        touch.sum,
-        touch.len,
-        touch.fields,
+        passes,
+        pass.payload,
+        pass.touch.sum,
+        pass.touch.len,
+        pass.touch.fields,
+        check_at,
+        if opts.check_at == u64::MAX {
+            "null".to_string()
+        } else {
+            opts.check_at.to_string()
+        },
     ))
 }
 
@@ -152,10 +194,27 @@ fn le_u64(b: &[u8], at: usize) -> Fallible<u64> {
 /// The floor for MCAP: walk the file's records (from the start magic to the footer), read
 /// each chunk record into a reused buffer and zstd-decompress its records into another reused
 /// buffer. No CRC, no record parsing, no allocation per chunk once the buffers have grown.
-fn bare_zstd(path: &Path) -> Fallible<String> {
+fn bare_zstd(path: &Path, opts: &Opts) -> Fallible<String> {
+    let start = Instant::now();
+    let mut passes = 0u32;
+    let line = loop {
+        let line = bare_zstd_pass(path)?;
+        passes += 1;
+        if start.elapsed().as_secs_f64() >= opts.min_seconds {
+            break line;
+        }
+    };
+    let seconds = start.elapsed().as_secs_f64() / f64::from(passes);
+    Ok(format!(
+        "{{\"tool\":\"bare-zstd\",\"mode\":\"bare-zstd\",\"path\":{},\"format\":\"mcap\",\"messages\":0,\"seconds\":{seconds:.6},\"passes\":{passes},{line}}}",
+        json_str(&path.display().to_string()),
+    ))
+}
+
+/// One pass of [`bare_zstd`]; returns its counts as JSON members.
+fn bare_zstd_pass(path: &Path) -> Fallible<String> {
     const OP_FOOTER: u8 = 0x02;
     const OP_CHUNK: u8 = 0x06;
-    let start = Instant::now();
     let mut file = File::open(path)?;
     let file_len = file.metadata()?.len();
     let mut offset = 8u64; // magic
@@ -210,12 +269,9 @@ fn bare_zstd(path: &Path) -> Fallible<String> {
         compressed += records_len as u64;
         decompressed += n as u64;
     }
-    let seconds = start.elapsed().as_secs_f64();
     Ok(format!(
-        "{{\"tool\":\"bare-zstd\",\"mode\":\"bare-zstd\",\"path\":{},\"format\":\"mcap\",\"bytes\":{},\"messages\":0,\"seconds\":{:.6},\"chunks\":{},\"compressed_bytes\":{},\"decompressed_bytes\":{},\"checksum\":{}}}",
-        json_str(&path.display().to_string()),
+        "\"bytes\":{},\"chunks\":{},\"compressed_bytes\":{},\"decompressed_bytes\":{},\"checksum\":{}",
         file_len,
-        seconds,
         chunks,
         compressed,
         decompressed,
@@ -223,27 +279,78 @@ fn bare_zstd(path: &Path) -> Fallible<String> {
     ))
 }
 
+/// Command-line options.
+struct Opts {
+    /// Repeat whole passes until this much time has gone by.
+    min_seconds: f64,
+    /// Record the walk's checksum after this many messages.
+    check_at: u64,
+}
+
+const USAGE: &str = "usage: cargo bench -p quovla-logs --bench read -- decode|read|bare-zstd PATH \
+                     [--min-seconds S] [--check-at N]";
+
+/// `cargo bench` runs benches in the package folder (`crates/logs`): a relative path that
+/// is not found there is taken from the workspace root instead.
+fn resolve(path: PathBuf) -> PathBuf {
+    if path.is_relative() && !path.exists() {
+        let from_root = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../..")
+            .join(&path);
+        if from_root.exists() {
+            return from_root;
+        }
+    }
+    path
+}
+
+fn parse_args() -> Result<(String, PathBuf, Opts), String> {
+    let mut opts = Opts {
+        min_seconds: 0.0,
+        check_at: u64::MAX,
+    };
+    let mut positional = Vec::new();
+    let mut args = std::env::args().skip(1);
+    while let Some(arg) = args.next() {
+        match arg.as_str() {
+            // `cargo bench` passes `--bench` to harness-less benches.
+            "--bench" => {}
+            "--min-seconds" => {
+                opts.min_seconds = args
+                    .next()
+                    .and_then(|v| v.parse().ok())
+                    .ok_or("--min-seconds needs a number")?;
+            }
+            "--check-at" => {
+                opts.check_at = args
+                    .next()
+                    .and_then(|v| v.parse().ok())
+                    .ok_or("--check-at needs a count")?;
+            }
+            a if a.starts_with("--") => return Err(format!("unknown option {a}")),
+            _ => positional.push(arg),
+        }
+    }
+    match <[String; 2]>::try_from(positional) {
+        Ok([mode, path]) => Ok((mode, resolve(PathBuf::from(path)), opts)),
+        Err(_) => Err("expected a mode and a path".into()),
+    }
+}
+
 fn main() -> ExitCode {
-    // `cargo bench` passes `--bench` to harness-less benches; ignore it and other flags.
-    let args: Vec<String> = std::env::args()
-        .skip(1)
-        .filter(|a| !a.starts_with("--"))
-        .collect();
-    let (mode, path) = match args.as_slice() {
-        [mode, path] => (mode.as_str(), Path::new(path)),
-        _ => {
-            eprintln!(
-                "usage: cargo bench -p quovla-logs --bench read -- decode|read|bare-zstd PATH"
-            );
+    let (mode, path, opts) = match parse_args() {
+        Ok(parsed) => parsed,
+        Err(e) => {
+            eprintln!("{e}\n{USAGE}");
             return ExitCode::from(2);
         }
     };
-    let result = match mode {
-        "decode" => read_log(path, true),
-        "read" => read_log(path, false),
-        "bare-zstd" => bare_zstd(path),
+    let result = match mode.as_str() {
+        "decode" => read_log(&path, true, &opts),
+        "read" => read_log(&path, false, &opts),
+        "bare-zstd" => bare_zstd(&path, &opts),
         other => {
-            eprintln!("unknown mode {other:?}: decode, read or bare-zstd");
+            eprintln!("unknown mode {other:?}: decode, read or bare-zstd\n{USAGE}");
             return ExitCode::from(2);
         }
     };

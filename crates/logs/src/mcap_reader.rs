@@ -3,6 +3,10 @@
 //! over the record headers; messages are then read one segment at a time through the mcap
 //! crate's sans-io `LinearReader` (record-length limit, chunk CRCs checked before any record of
 //! the chunk is used) and merged into log-time order.
+//!
+//! No record body reaches `mcap::parse_record` (directly, or through the `SummaryReader`) before
+//! [`check_record`] has checked it: the mcap crate reserves a string's declared `u32` length
+//! before reading it, so an unchecked 100-byte record could ask for 4 GiB.
 
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -224,20 +228,95 @@ impl McapLog {
             ));
         }
         let body = self.record_body(8, opcode, len)?;
-        match mcap::parse_record(opcode, &body) {
-            Ok(mcap::records::Record::Header(header)) => {
+        match self.parse_record(8, opcode, &body, "header record")? {
+            mcap::records::Record::Header(header) => {
                 self.details.profile = Some(header.profile).filter(|p| !p.is_empty());
                 self.details.library = Some(header.library).filter(|l| !l.is_empty());
                 Ok(())
             }
-            Ok(_) => Err(self.structure_error(8, "expected a header record".into())),
-            Err(e) => Err(self.mcap_error(8, "header record", e)),
+            _ => Err(self.structure_error(8, "expected a header record".into())),
         }
+    }
+
+    /// [`check_record`], then `mcap::parse_record`; errors name the record at `offset`.
+    fn parse_record<'b>(
+        &self,
+        offset: u64,
+        opcode: u8,
+        body: &'b [u8],
+        what: &str,
+    ) -> Result<mcap::records::Record<'b>, LogError> {
+        check_record(opcode, body)
+            .map_err(|problem| self.structure_error(offset, format!("{what}: {problem}")))?;
+        mcap::parse_record(opcode, body).map_err(|e| self.mcap_error(offset, what, e))
+    }
+
+    /// Checks every record of the summary section (from the footer's `summary_start` to the
+    /// end of the file, the records the mcap `SummaryReader` will parse) with [`check_record`]
+    /// before that reader sees them. A file without a readable footer passes: the reader itself
+    /// reports that.
+    fn check_summary_section(&self) -> Result<(), String> {
+        // footer record: opcode (1) + length (8) + summary_start (8) + summary_offset_start (8)
+        // + crc (4), then the end magic (8)
+        const FOOTER_AND_MAGIC: u64 = RECORD_PREFIX + 20 + 8;
+        let file_len = self.source.len();
+        if file_len < 8 + FOOTER_AND_MAGIC {
+            return Ok(());
+        }
+        let footer_at = file_len - FOOTER_AND_MAGIC;
+        let mut footer = [0u8; 17];
+        self.source
+            .read_exact_at(&mut footer, footer_at)
+            .map_err(|e| format!("summary section unreadable: {e}"))?;
+        if footer[0] != op::FOOTER {
+            return Ok(());
+        }
+        let mut start = [0u8; 8];
+        start.copy_from_slice(&footer[9..17]);
+        let summary_start = u64::from_le_bytes(start);
+        if summary_start == 0 {
+            return Ok(());
+        }
+        let end = file_len - 8;
+        let mut offset = summary_start;
+        while offset < end {
+            let (opcode, len) = self
+                .record_prefix(offset)
+                .map_err(|e| format!("summary section: {e}"))?;
+            match opcode {
+                // The summary reader would decompress a chunk and parse its records unseen; the
+                // summary section never holds one.
+                op::CHUNK => {
+                    return Err(format!(
+                        "summary section holds a chunk record (at byte offset {offset})"
+                    ))
+                }
+                op::HEADER
+                | op::SCHEMA
+                | op::CHANNEL
+                | op::CHUNK_INDEX
+                | op::ATTACHMENT
+                | op::ATTACHMENT_INDEX
+                | op::METADATA
+                | op::METADATA_INDEX => {
+                    let body = self
+                        .record_body(offset, opcode, len)
+                        .map_err(|e| format!("summary section: {e}"))?;
+                    check_record(opcode, &body).map_err(|problem| {
+                        format!("summary section: record at byte offset {offset}: {problem}")
+                    })?;
+                }
+                _ => {}
+            }
+            offset += RECORD_PREFIX + len;
+        }
+        Ok(())
     }
 
     /// Uses the summary section when it exists and its chunk index agrees with the file.
     /// `Ok(false)`: no usable summary (walk instead); `Err`: a summary that is damaged.
     fn read_summary(&mut self) -> Result<bool, String> {
+        self.check_summary_section()?;
         let file_len = self.source.len();
         let mut reader = SummaryReader::new_with_options(
             SummaryReaderOptions::default()
@@ -354,7 +433,9 @@ impl McapLog {
             let body = self
                 .record_body(index.offset, opcode, len)
                 .map_err(|e| e.to_string())?;
-            if let Ok(mcap::records::Record::Metadata(m)) = mcap::parse_record(opcode, &body) {
+            if let Ok(mcap::records::Record::Metadata(m)) =
+                self.parse_record(index.offset, opcode, &body, "metadata record")
+            {
                 self.details.metadata.push(MetadataInfo {
                     name: m.name,
                     entries: m.metadata,
@@ -494,9 +575,7 @@ impl McapLog {
             }
             op::SCHEMA | op::CHANNEL | op::METADATA => {
                 let body = self.record_body(offset, opcode, len)?;
-                match mcap::parse_record(opcode, &body)
-                    .map_err(|e| self.mcap_error(offset, "record", e))?
-                {
+                match self.parse_record(offset, opcode, &body, "record")? {
                     mcap::records::Record::Schema { header, data } => {
                         self.registry
                             .add_schema(header.id, header.name, header.encoding, &data)
@@ -649,6 +728,179 @@ fn reissue(path: &Path, e: &LogError) -> LogError {
     }
 }
 
+/// Checks, for the record types whose body holds length-prefixed strings, that each declared
+/// length fits in what is left of the body, reading the fields exactly as the mcap crate's
+/// parser does (its string and map layouts). `mcap::parse_record` reserves a string's declared
+/// length before reading it, so without this check a tiny record could ask for up to 4 GiB.
+/// Also refuses an attachment body too short for its trailing CRC (which `parse_record` would
+/// slice out of bounds). Other record types pass unchanged.
+pub(crate) fn check_record(opcode: u8, body: &[u8]) -> Result<(), String> {
+    let mut r = FieldReader { body, pos: 0 };
+    match opcode {
+        op::HEADER => {
+            r.string("profile")?;
+            r.string("library")?;
+        }
+        op::SCHEMA => {
+            r.skip(2, "schema id")?;
+            r.string("schema name")?;
+            r.string("schema encoding")?;
+        }
+        op::CHANNEL => {
+            r.skip(4, "channel and schema ids")?;
+            r.string("topic")?;
+            r.string("message encoding")?;
+            r.string_map("channel metadata")?;
+        }
+        op::CHUNK => {
+            r.skip(28, "chunk header")?;
+            r.string("chunk compression")?;
+        }
+        op::CHUNK_INDEX => {
+            r.skip(32, "chunk index times and offsets")?;
+            // message_index_offsets: u16 channel id -> u64 offset
+            r.int_map(2 + 8, "message index offsets")?;
+            r.skip(8, "message index length")?;
+            r.string("chunk index compression")?;
+        }
+        op::ATTACHMENT => {
+            r.skip(16, "attachment times")?;
+            r.string("attachment name")?;
+            r.string("attachment media type")?;
+            r.skip(8, "attachment data length")?;
+            r.skip(4, "attachment crc")?;
+        }
+        op::ATTACHMENT_INDEX => {
+            r.skip(40, "attachment index offsets, times and size")?;
+            r.string("attachment name")?;
+            r.string("attachment media type")?;
+        }
+        op::METADATA => {
+            r.string("metadata name")?;
+            r.string_map("metadata")?;
+        }
+        op::METADATA_INDEX => {
+            r.skip(16, "metadata index offset and length")?;
+            r.string("metadata name")?;
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+/// For a chunk record (prefix included) without compression, checks that the records in its
+/// data each fit in what is left of that data, as the mcap `LinearReader` does not: it reads an
+/// uncompressed chunk's records straight from the file and subtracts each record's length from
+/// the chunk's remaining bytes, which underflows (a panic under overflow checks, else records
+/// read from past the chunk) when a record claims more than the chunk has left. Compressed
+/// chunks pass: there the decompressor bounds every record by the uncompressed size.
+fn check_uncompressed_chunk(record: &[u8]) -> Result<(), String> {
+    let body = record.get(RECORD_PREFIX as usize..).unwrap_or_default();
+    let mut r = FieldReader { body, pos: 0 };
+    r.skip(28, "chunk header")?;
+    if r.u32("chunk compression")? != 0 {
+        return Ok(());
+    }
+    let data_len = r.u64("chunk data length")?;
+    let data = match usize::try_from(data_len) {
+        // The reader itself refuses a data length longer than the record.
+        Ok(n) if n <= body.len() - r.pos => &body[r.pos..r.pos + n],
+        _ => return Ok(()),
+    };
+    let mut pos = 0usize;
+    while pos < data.len() {
+        let left = data.len() - pos;
+        if left < RECORD_PREFIX as usize {
+            return Err(format!(
+                "the last {left} bytes of the uncompressed chunk's data are too few for a record \
+                 (opcode and length take 9)"
+            ));
+        }
+        let mut len_bytes = [0u8; 8];
+        len_bytes.copy_from_slice(&data[pos + 1..pos + 9]);
+        let len = u64::from_le_bytes(len_bytes);
+        let room = left - RECORD_PREFIX as usize;
+        match usize::try_from(len) {
+            Ok(len) if len <= room => pos += RECORD_PREFIX as usize + len,
+            _ => {
+                return Err(format!(
+                    "record with opcode 0x{:02x} at byte {pos} of the uncompressed chunk's data \
+                     claims {len} bytes but only {room} remain in the chunk",
+                    data[pos]
+                ))
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A cursor over a record body for [`check_record`]: only lengths are read, nothing is copied.
+struct FieldReader<'b> {
+    body: &'b [u8],
+    pos: usize,
+}
+
+impl FieldReader<'_> {
+    fn skip(&mut self, n: u64, what: &str) -> Result<(), String> {
+        let left = self.body.len() - self.pos;
+        match usize::try_from(n) {
+            Ok(n) if n <= left => {
+                self.pos += n;
+                Ok(())
+            }
+            _ => Err(format!(
+                "{what} ({n} bytes at byte {} of the body) runs past the end of the {}-byte record",
+                self.pos,
+                self.body.len()
+            )),
+        }
+    }
+
+    fn u32(&mut self, what: &str) -> Result<u32, String> {
+        let at = self.pos;
+        self.skip(4, what)?;
+        let mut b = [0u8; 4];
+        b.copy_from_slice(&self.body[at..at + 4]);
+        Ok(u32::from_le_bytes(b))
+    }
+
+    fn u64(&mut self, what: &str) -> Result<u64, String> {
+        let at = self.pos;
+        self.skip(8, what)?;
+        let mut b = [0u8; 8];
+        b.copy_from_slice(&self.body[at..at + 8]);
+        Ok(u64::from_le_bytes(b))
+    }
+
+    /// `u32` byte length + UTF-8 bytes.
+    fn string(&mut self, what: &str) -> Result<(), String> {
+        let len = self.u32(what)?;
+        self.skip(u64::from(len), what)
+    }
+
+    /// `u32` byte length, then key/value string pairs until that many bytes are consumed (the
+    /// last pair may run past it, as in the mcap parser).
+    fn string_map(&mut self, what: &str) -> Result<(), String> {
+        let byte_len = self.u32(what)? as usize;
+        let start = self.pos;
+        while self.pos - start < byte_len {
+            self.string(what)?;
+            self.string(what)?;
+        }
+        Ok(())
+    }
+
+    /// `u32` byte length, then fixed-size entries until that many bytes are consumed.
+    fn int_map(&mut self, entry: u64, what: &str) -> Result<(), String> {
+        let byte_len = self.u32(what)? as usize;
+        let start = self.pos;
+        while self.pos - start < byte_len {
+            self.skip(entry, what)?;
+        }
+        Ok(())
+    }
+}
+
 fn compression_name(name: &str) -> String {
     if name.is_empty() {
         "none".into()
@@ -678,6 +930,10 @@ impl BatchSource<Message, LogError> for SegmentBatches<'_> {
         let log = self.log;
         let bytes = read_vec_at(log.source.as_ref(), segment.offset, segment.length)
             .map_err(crate::error::io_error(&log.path))?;
+        if !segment.loose {
+            check_uncompressed_chunk(&bytes)
+                .map_err(|problem| log.structure_error(segment.offset, problem))?;
+        }
         let mut reader = LinearReader::new_with_options(
             LinearReaderOptions::default()
                 .with_skip_start_magic(true)
@@ -702,8 +958,8 @@ impl BatchSource<Message, LogError> for SegmentBatches<'_> {
                 }
                 LinearReadEvent::Record { opcode, data } => match opcode {
                     op::MESSAGE => {
-                        let record = mcap::parse_record(opcode, data)
-                            .map_err(|e| log.mcap_error(segment.offset, "message record", e))?;
+                        let record =
+                            log.parse_record(segment.offset, opcode, data, "message record")?;
                         let mcap::records::Record::Message { header, data } = record else {
                             continue;
                         };
@@ -735,9 +991,7 @@ impl BatchSource<Message, LogError> for SegmentBatches<'_> {
                         });
                     }
                     op::SCHEMA | op::CHANNEL => {
-                        match mcap::parse_record(opcode, data)
-                            .map_err(|e| log.mcap_error(segment.offset, "record in chunk", e))?
-                        {
+                        match log.parse_record(segment.offset, opcode, data, "record in chunk")? {
                             mcap::records::Record::Schema { header, data }
                                 if !self.registry.schemas.contains_key(&header.id) =>
                             {
@@ -762,5 +1016,162 @@ impl BatchSource<Message, LogError> for SegmentBatches<'_> {
             }
         }
         Ok(messages)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
+
+    use super::*;
+    use crate::MemorySource;
+
+    /// Opens `bytes` as an in-memory MCAP and returns it with the error its message stream ends
+    /// with (if any) and the number of messages before it.
+    fn open(bytes: &[u8]) -> (McapLog, u64, Option<LogError>) {
+        let source = Arc::new(MemorySource(bytes.to_vec().into()));
+        let log = McapLog::open(Path::new("mem.mcap"), source, &OpenOptions::default()).unwrap();
+        let mut count = 0;
+        let mut error = None;
+        for message in log.messages(None).unwrap() {
+            match message {
+                Ok(_) => count += 1,
+                Err(e) => error = Some(e),
+            }
+        }
+        (log, count, error)
+    }
+
+    /// fuzz/ mcap_read, minimized: magic, an empty header record, then a channel record (at byte
+    /// 25) of 10 bytes whose topic declares 0xC000_0000 bytes; data end; magic. The mcap parser
+    /// reserved the declared 3 GiB before finding that only 2 bytes follow.
+    const HUGE_TOPIC: &[u8] = b"\x89MCAP0\r\n\
+        \x01\x08\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\
+        \x04\x0a\0\0\0\0\0\0\0\x01\0\0\0\0\0\0\xc0/t\
+        \x0f\x04\0\0\0\0\0\0\0\0\0\0\0\
+        \x89MCAP0\r\n";
+
+    #[test]
+    fn string_longer_than_its_record_is_damage_not_an_allocation() {
+        assert!(check_record(op::CHANNEL, &HUGE_TOPIC[34..44]).is_err());
+        let (_, count, error) = open(HUGE_TOPIC);
+        assert_eq!(count, 0);
+        match error {
+            Some(LogError::McapStructure {
+                offset, message, ..
+            }) => {
+                assert_eq!(offset, 25);
+                assert!(message.contains("topic"), "{message}");
+                assert!(message.contains("runs past the end"), "{message}");
+            }
+            other => panic!("expected a structure error at the channel record, got {other:?}"),
+        }
+    }
+
+    /// magic, empty header, data end, then a summary section of one record (`opcode`, `body`),
+    /// the footer pointing at it, magic.
+    fn with_summary_record(opcode: u8, body: &[u8]) -> Vec<u8> {
+        let mut file = MAGIC.to_vec();
+        file.extend_from_slice(b"\x01\x08\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0");
+        file.extend_from_slice(b"\x0f\x04\0\0\0\0\0\0\0\0\0\0\0");
+        let summary_start = file.len() as u64;
+        file.push(opcode);
+        file.extend_from_slice(&(body.len() as u64).to_le_bytes());
+        file.extend_from_slice(body);
+        file.push(op::FOOTER);
+        file.extend_from_slice(&20u64.to_le_bytes());
+        file.extend_from_slice(&summary_start.to_le_bytes());
+        file.extend_from_slice(&[0; 12]);
+        file.extend_from_slice(MAGIC);
+        file
+    }
+
+    #[test]
+    fn summary_records_are_checked_before_the_summary_reader_parses_them() {
+        let cases: [(u8, &[u8], &str); 3] = [
+            // the channel record of HUGE_TOPIC
+            (op::CHANNEL, &HUGE_TOPIC[34..44], "topic"),
+            // an attachment without room for its CRC (an out-of-bounds slice in mcap)
+            (op::ATTACHMENT, &[0; 32], "attachment crc"),
+            // a chunk, whose records the summary reader would parse unchecked
+            (op::CHUNK, &[0; 40], "chunk record"),
+        ];
+        for (opcode, body, expected) in cases {
+            let (log, count, error) = open(&with_summary_record(opcode, body));
+            assert_eq!(count, 0);
+            assert!(error.is_none(), "{error:?}");
+            let problem = log.details().index_problem.unwrap_or_default();
+            assert!(problem.contains(expected), "opcode {opcode:#x}: {problem}");
+            assert!(!log.details().indexed);
+        }
+    }
+
+    /// fuzz/ mcap_read, minimized: an uncompressed chunk record (at byte 25) whose 9 bytes of
+    /// data hold one record prefix claiming 1 more byte, followed by 1 byte of padding inside the
+    /// chunk record. The mcap `LinearReader` consumed 10 bytes and subtracted them from the 9 the
+    /// chunk had left: "attempt to subtract with overflow".
+    const CHUNK_RECORD_OVERRUN: &[u8] = b"\x89MCAP0\r\n\
+        \x01\x08\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\
+        \x06\x32\0\0\0\0\0\0\0\
+        \0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\x09\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\
+        \x09\0\0\0\0\0\0\0\x05\x01\0\0\0\0\0\0\0\0\
+        \x0f\x04\0\0\0\0\0\0\0\0\0\0\0\
+        \x89MCAP0\r\n";
+
+    #[test]
+    fn record_running_past_an_uncompressed_chunk_is_damage_not_a_panic() {
+        assert_eq!(CHUNK_RECORD_OVERRUN.len(), 105);
+        let (log, count, error) = open(CHUNK_RECORD_OVERRUN);
+        assert_eq!(log.details().chunk_count, 1);
+        assert_eq!(count, 0);
+        match error {
+            Some(LogError::McapStructure {
+                offset, message, ..
+            }) => {
+                assert_eq!(offset, 25);
+                assert!(
+                    message.contains("claims 1 bytes but only 0 remain"),
+                    "{message}"
+                );
+            }
+            other => panic!("expected a structure error at the chunk, got {other:?}"),
+        }
+        // A chunk whose records tile its data exactly passes, as does a compressed one.
+        let mut exact = CHUNK_RECORD_OVERRUN[25..84].to_vec();
+        exact[75 - 25] = 0; // the inner record (opcode at byte 74) claims 0 bytes
+        assert!(check_uncompressed_chunk(&exact).is_ok());
+    }
+
+    #[test]
+    fn attachment_too_short_for_its_crc_is_refused() {
+        // times (16) + two empty strings (8) + data length (8), no CRC: `parse_record` would
+        // slice `body[32..body.len() - 4]` out of bounds.
+        let body = [0u8; 32];
+        assert!(check_record(op::ATTACHMENT, &body).is_err());
+        let mut with_crc = body.to_vec();
+        with_crc.extend_from_slice(&[0; 4]);
+        assert!(check_record(op::ATTACHMENT, &with_crc).is_ok());
+        assert!(mcap::parse_record(op::ATTACHMENT, &with_crc).is_ok());
+    }
+
+    #[test]
+    fn maps_are_walked_as_the_mcap_parser_walks_them() {
+        // A channel whose metadata map declares 1 byte: the parser still reads a whole pair.
+        let mut body = vec![1, 0, 0, 0];
+        for s in ["/t", "cdr"] {
+            body.extend_from_slice(&(s.len() as u32).to_le_bytes());
+            body.extend_from_slice(s.as_bytes());
+        }
+        body.extend_from_slice(&1u32.to_le_bytes());
+        for s in ["k", "v"] {
+            body.extend_from_slice(&(s.len() as u32).to_le_bytes());
+            body.extend_from_slice(s.as_bytes());
+        }
+        assert!(check_record(op::CHANNEL, &body).is_ok());
+        assert!(mcap::parse_record(op::CHANNEL, &body).is_ok());
+        // The same map with its value's length raised past the end of the body.
+        let at = body.len() - 5;
+        body[at..at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(check_record(op::CHANNEL, &body).is_err());
     }
 }

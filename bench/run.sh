@@ -1,0 +1,86 @@
+#!/usr/bin/env bash
+# `make bench`: ingest throughput of quovla against Python rosbags / mcap on the same files.
+#
+#   bash bench/run.sh                 # everything (≈ 12 min the first time, ≈ 6 min with the logs cached)
+#   JOINT_S=300 IMAGES_S=10 bash bench/run.sh   # shorter logs
+#
+# Environment: JOINT_S (log seconds of joint1k, default 1500), IMAGES_S (images, default 30),
+# REPEAT (runs of each quovla measurement, median reported; default 3), MIN_SECONDS (each
+# quovla run repeats whole passes for at least this long; default 1), PY_MAX_MESSAGES (a Python
+# reader stops after this many messages and reports the rate of that prefix, whose checksum is
+# compared with quovla's over the same prefix; default 500000, 0 = whole file), PY_MAX_SECONDS
+# (the same by time; default 0 = off), SKIP_CAT=1 (no `quovla cat --json` lines), VENV.
+#
+# Logs come from tools/gen_fixtures.py --large and are cached in bench/out/<kind>-<S>s/ (about
+# 1.6 GB for joint1k at 1500 s, 0.65 GB for images at 30 s); the table goes to stdout and
+# bench/out/results.json. See bench/README.md for what each line measures.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+VENV=${VENV:-.venv}
+PY=$VENV/bin/python
+JOINT_S=${JOINT_S:-1500}
+IMAGES_S=${IMAGES_S:-30}
+REPEAT=${REPEAT:-3}
+PY_MAX_SECONDS=${PY_MAX_SECONDS:-0}
+PY_MAX_MESSAGES=${PY_MAX_MESSAGES:-500000}
+MIN_SECONDS=${MIN_SECONDS:-1}
+OUT=bench/out
+CARGO=${CARGO:-cargo}
+TARGET=${CARGO_TARGET_DIR:-target}
+
+log() { printf '== %s\n' "$*" >&2; }
+
+if [ ! -x /usr/bin/time ]; then
+  log "/usr/bin/time is missing (peak RSS needs it): trying apt-get install time"
+  if command -v sudo >/dev/null 2>&1; then sudo apt-get install -y time >&2; else apt-get install -y time >&2; fi
+fi
+
+# Benchmark-only Python packages (none at present beyond tests/requirements.txt).
+if grep -qv '^\s*\(#\|$\)' bench/requirements.txt 2>/dev/null; then
+  "$VENV/bin/pip" install --quiet --disable-pip-version-check -r bench/requirements.txt
+fi
+
+mkdir -p "$OUT"
+
+# gen KIND SECONDS FORMATS: bench/out/KIND-Ss/, written to a temporary folder and renamed when
+# complete, so an interrupted run never leaves a half log in the cache.
+gen() {
+  local kind=$1 secs=$2 formats=$3 dir="$OUT/$1-$2s"
+  if [ -f "$dir/.complete" ]; then
+    log "$kind ${secs}s logs cached in $dir"
+  else
+    for stale in "$OUT/$kind"-*s; do
+      [ -e "$stale" ] && [ "$stale" != "$dir" ] && { log "removing stale $stale"; rm -rf "$stale"; }
+    done
+    log "generating $kind ${secs}s ($formats) into $dir"
+    rm -rf "$dir.tmp" "$dir"
+    "$PY" tools/gen_fixtures.py --large "$kind" --seconds "$secs" --formats "$formats" --out "$dir.tmp" >&2
+    touch "$dir.tmp/.complete"
+    mv "$dir.tmp" "$dir"
+  fi
+}
+gen joint1k "$JOINT_S" mcap,ros1,ros2-sqlite3,ros2-mcap
+gen images "$IMAGES_S" mcap
+
+log "building release (quovla CLI, bench binary)"
+"$CARGO" build --release -p quovla >&2
+BENCH_BIN=$("$CARGO" bench -p quovla-logs --bench read --no-run --message-format=json 2>/dev/null |
+  "$PY" -c 'import json,sys
+exe=[m["executable"] for m in map(json.loads,sys.stdin) if m.get("reason")=="compiler-artifact" and m.get("executable") and m["target"]["name"]=="read"]
+print(exe[-1])')
+[ -x "$BENCH_BIN" ] || { echo "bench binary not found" >&2; exit 1; }
+
+J="$OUT/joint1k-${JOINT_S}s"
+I="$OUT/images-${IMAGES_S}s"
+args=(--bench-bin "$BENCH_BIN" --quovla "$TARGET/release/quovla" --repeat "$REPEAT"
+      --min-seconds "$MIN_SECONDS" --py-max-seconds "$PY_MAX_SECONDS" --py-max-messages "$PY_MAX_MESSAGES"
+      --out "$OUT/results.json"
+      --log "joint1k:mcap:$J/joint1k.mcap"
+      --log "joint1k:ros1:$J/joint1k.bag"
+      --log "joint1k:ros2-sqlite3:$J/joint1k_ros2"
+      --log "joint1k:ros2-mcap:$J/joint1k_ros2mcap"
+      --log "images:mcap:$I/images.mcap:bare-zstd")
+[ "${SKIP_CAT:-0}" = 1 ] && args+=(--skip-cat)
+log "running (each tool on each file; progress below, table at the end)"
+"$PY" bench/bench.py "${args[@]}"

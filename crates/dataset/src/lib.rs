@@ -1,0 +1,65 @@
+//! The frame dataset of quovla, in the LeRobot v3.0 layout, so that lerobot's
+//! `LeRobotDataset("local/x", root=DIR)` loads it unchanged, offline.
+//!
+//! ```text
+//! DIR/
+//!   meta/info.json                          codebase_version v3.0, fps, features, totals
+//!   meta/stats.json                         per feature: min max mean std count q01 q10 q50 q90 q99
+//!   meta/tasks.parquet                      task (pandas index) -> task_index
+//!   meta/episodes/chunk-000/file-000.parquet   one row per episode (+ per-episode stats)
+//!   data/chunk-NNN/file-NNN.parquet         one row per frame, one row group per episode
+//! ```
+//!
+//! [`DatasetWriter`] builds a dataset in a temporary folder beside the target and renames it
+//! into place when [`DatasetWriter::finish`] succeeds, so a target is never half written;
+//! the same inputs give byte-identical files. [`Dataset`] reads ours and LeRobot's own v3.0
+//! datasets (Parquet-stored features; videos are not decoded). `docs/dataset-layout.md`
+//! describes every file and column and the choices made where LeRobot leaves room.
+//!
+//! ```no_run
+//! use quovla_dataset::*;
+//! # fn main() -> Result<()> {
+//! let spec = DatasetSpec {
+//!     fps: 10,
+//!     robot_type: Some("panda".into()),
+//!     state: Some(VectorFeature::state(["x", "y"])),
+//!     action: Some(VectorFeature::action(["vx", "vy"])),
+//!     extra: vec![],
+//!     cameras: vec![],
+//! };
+//! let mut w = DatasetWriter::create("out/ds".as_ref(), spec, WriteOptions::default())?;
+//! w.write_episode(&Episode {
+//!     task: "push the block".into(),
+//!     timestamps: vec![0.0, 0.1],
+//!     state: vec![0.0, 0.0, 0.1, 0.0],
+//!     action: vec![1.0, 0.0, 1.0, 0.0],
+//!     ..Default::default()
+//! })?;
+//! w.finish()?;
+//! let ds = Dataset::open("out/ds".as_ref())?;
+//! for ep in ds.read_episodes(ReadOptions::default()) {
+//!     let ep = ep?;
+//!     assert_eq!(ep.state().map(|s| s.dim), Some(2));
+//! }
+//! # Ok(())
+//! # }
+//! ```
+
+mod error;
+pub mod layout;
+mod reader;
+mod schema;
+mod spec;
+pub mod stats;
+mod writer;
+
+pub use error::{Error, Result};
+pub use layout::{FeatureInfo, Features, Info};
+pub use reader::{
+    Dataset, EpisodeData, EpisodeMeta, EpisodeReader, ImageData, ReadOptions, VectorData,
+};
+pub use spec::{
+    CameraFeature, DatasetSpec, Episode, ImageFormat, VectorFeature, WriteOptions, ACTION_KEY,
+    IMAGE_KEY_PREFIX, STATE_KEY,
+};
+pub use writer::{DatasetSummary, DatasetWriter, EpisodeIndex};

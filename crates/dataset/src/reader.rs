@@ -1,0 +1,918 @@
+//! Reader of LeRobot v3.0 frame datasets — ours and LeRobot's own.
+//!
+//! Liberal in what it accepts: vectors as fixed-size lists, lists or large lists of
+//! float32/float64 (or a bare float column for shape `[1]`), any integer width for the
+//! index columns, images as `struct{bytes, path}` with binary, large binary or binary view
+//! bytes, extra columns ignored, episodes split over row groups in any way. Damaged files
+//! give an error naming the file, never a panic (the Parquet decoder is run under
+//! `catch_unwind` as a last line of defence).
+
+use std::collections::VecDeque;
+use std::fs::File;
+use std::panic::AssertUnwindSafe;
+use std::path::{Path, PathBuf};
+
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float32Type, Float64Type};
+use arrow_array::{Array, ArrayRef, RecordBatch};
+use arrow_schema::DataType;
+use bytes::Bytes;
+use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
+use parquet::arrow::ProjectionMask;
+
+use crate::error::{Error, Result};
+use crate::layout::{self, Info, METADATA_COLUMN};
+use crate::spec::{ACTION_KEY, STATE_KEY};
+
+/// One row of the episodes table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeMeta {
+    /// `episode_index`.
+    pub episode_index: u64,
+    /// Tasks of the episode (`tasks`).
+    pub tasks: Vec<String>,
+    /// Frames (`length`).
+    pub length: u64,
+    /// `data/chunk_index`.
+    pub data_chunk_index: u64,
+    /// `data/file_index`.
+    pub data_file_index: u64,
+    /// Global index of the first frame (`dataset_from_index`).
+    pub dataset_from_index: u64,
+    /// One past the global index of the last frame (`dataset_to_index`).
+    pub dataset_to_index: u64,
+    /// Our provenance column (`quovla/metadata`), when present.
+    pub metadata: Option<serde_json::Map<String, serde_json::Value>>,
+}
+
+/// A float vector column of one episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VectorData {
+    /// Feature key.
+    pub key: String,
+    /// Values per frame.
+    pub dim: usize,
+    /// `frames × dim` values, row-major.
+    pub values: Vec<f32>,
+}
+
+impl VectorData {
+    /// Frame `i`'s values.
+    pub fn row(&self, i: usize) -> Option<&[f32]> {
+        self.values.get(i * self.dim..(i + 1) * self.dim)
+    }
+}
+
+/// A camera column of one episode: the encoded frames.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImageData {
+    /// Feature key.
+    pub key: String,
+    /// Encoded bytes (PNG, JPEG, ...) per frame.
+    pub frames: Vec<Bytes>,
+}
+
+/// All frames of one episode, column by column.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct EpisodeData {
+    /// `episode_index`.
+    pub episode_index: u64,
+    /// `timestamp` per frame.
+    pub timestamps: Vec<f32>,
+    /// `frame_index` per frame.
+    pub frame_index: Vec<i64>,
+    /// `index` (global frame index) per frame.
+    pub index: Vec<i64>,
+    /// `task_index` per frame.
+    pub task_index: Vec<i64>,
+    /// Float vector features (state, action, others), in `info.json` order.
+    pub vectors: Vec<VectorData>,
+    /// Image features, in `info.json` order (empty when images were not asked for).
+    pub images: Vec<ImageData>,
+}
+
+impl EpisodeData {
+    /// Frames in the episode.
+    pub fn len(&self) -> usize {
+        self.timestamps.len()
+    }
+
+    /// True without frames.
+    pub fn is_empty(&self) -> bool {
+        self.timestamps.is_empty()
+    }
+
+    /// The vector feature `key`.
+    pub fn vector(&self, key: &str) -> Option<&VectorData> {
+        self.vectors.iter().find(|v| v.key == key)
+    }
+
+    /// `observation.state`.
+    pub fn state(&self) -> Option<&VectorData> {
+        self.vector(STATE_KEY)
+    }
+
+    /// `action`.
+    pub fn action(&self) -> Option<&VectorData> {
+        self.vector(ACTION_KEY)
+    }
+
+    /// The camera `key`.
+    pub fn images(&self, key: &str) -> Option<&ImageData> {
+        self.images.iter().find(|v| v.key == key)
+    }
+}
+
+/// Which columns to read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReadOptions {
+    /// Read image columns (the bulk of the bytes); stats and chunking need only vectors.
+    pub images: bool,
+}
+
+impl Default for ReadOptions {
+    fn default() -> Self {
+        ReadOptions { images: true }
+    }
+}
+
+/// An opened frame dataset: its meta files, with the data read on demand.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    root: PathBuf,
+    info: Info,
+    tasks: Vec<String>,
+    episodes: Vec<EpisodeMeta>,
+    stats: Option<serde_json::Value>,
+}
+
+impl Dataset {
+    /// Reads `meta/info.json`, `meta/tasks.parquet`, `meta/episodes/*/*.parquet` and (if
+    /// present) `meta/stats.json`.
+    pub fn open(root: &Path) -> Result<Dataset> {
+        let info = Info::read(root)?;
+        let tasks = read_tasks(&layout::join(root, layout::TASKS_PATH))?;
+        let episodes = read_episodes(root)?;
+        let stats_path = layout::join(root, layout::STATS_PATH);
+        let stats = match std::fs::read(&stats_path) {
+            Ok(b) => Some(serde_json::from_slice(&b).map_err(|source| Error::Json {
+                path: stats_path.clone(),
+                source,
+            })?),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(Error::io(&stats_path, e)),
+        };
+        Ok(Dataset {
+            root: root.to_path_buf(),
+            info,
+            tasks,
+            episodes,
+            stats,
+        })
+    }
+
+    /// The dataset folder.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// `meta/info.json`.
+    pub fn info(&self) -> &Info {
+        &self.info
+    }
+
+    /// Task strings, indexed by `task_index`.
+    pub fn tasks(&self) -> &[String] {
+        &self.tasks
+    }
+
+    /// The episodes table, sorted by `episode_index`.
+    pub fn episodes(&self) -> &[EpisodeMeta] {
+        &self.episodes
+    }
+
+    /// `meta/stats.json` as JSON, if the dataset has one.
+    pub fn stats(&self) -> Option<&serde_json::Value> {
+        self.stats.as_ref()
+    }
+
+    /// Data files the episodes point to, in (chunk, file) order.
+    pub fn data_files(&self) -> Vec<PathBuf> {
+        let mut idx: Vec<(u64, u64)> = self
+            .episodes
+            .iter()
+            .map(|e| (e.data_chunk_index, e.data_file_index))
+            .collect();
+        idx.sort_unstable();
+        idx.dedup();
+        idx.into_iter()
+            .map(|(c, f)| {
+                layout::join(&self.root, &layout::format_path(&self.info.data_path, c, f))
+            })
+            .collect()
+    }
+
+    /// Iterates over all episodes in file order, one at a time (memory: one row group plus
+    /// one episode).
+    pub fn read_episodes(&self, options: ReadOptions) -> EpisodeReader {
+        EpisodeReader {
+            files: self.data_files().into(),
+            plan: ColumnPlan::new(&self.info, options),
+            episodes: self.episodes.clone(),
+            current: None,
+            pending: None,
+            ready: VecDeque::new(),
+            failed: false,
+        }
+    }
+
+    /// Reads one episode by `episode_index`.
+    pub fn read_episode(&self, episode_index: u64, options: ReadOptions) -> Result<EpisodeData> {
+        let meta = self
+            .episodes
+            .iter()
+            .find(|e| e.episode_index == episode_index)
+            .ok_or_else(|| {
+                Error::format(
+                    layout::join(&self.root, layout::EPISODES_DIR),
+                    format!("no episode {episode_index}"),
+                )
+            })?;
+        let path = layout::join(
+            &self.root,
+            &layout::format_path(
+                &self.info.data_path,
+                meta.data_chunk_index,
+                meta.data_file_index,
+            ),
+        );
+        let mut reader = EpisodeReader {
+            files: VecDeque::from([path.clone()]),
+            plan: ColumnPlan::new(&self.info, options),
+            episodes: vec![meta.clone()],
+            current: None,
+            pending: None,
+            ready: VecDeque::new(),
+            failed: false,
+        };
+        for ep in reader.by_ref() {
+            let ep = ep?;
+            if ep.episode_index == episode_index {
+                return Ok(ep);
+            }
+        }
+        Err(Error::format(
+            path,
+            format!("episode {episode_index} is not in this file"),
+        ))
+    }
+}
+
+/// Runs a Parquet call, turning a decoder panic into an error naming the file.
+fn guarded<T>(path: &Path, f: impl FnOnce() -> Result<T>) -> Result<T> {
+    match std::panic::catch_unwind(AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(_) => Err(Error::format(
+            path,
+            "the Parquet decoder failed on this file (corrupt?)",
+        )),
+    }
+}
+
+/// Opens a Parquet file, reading the root columns `keep` selects (all when `None`).
+fn open_parquet(
+    path: &Path,
+    keep: Option<&dyn Fn(&str) -> bool>,
+) -> Result<ParquetRecordBatchReader> {
+    guarded(path, || {
+        let file = File::open(path).map_err(|e| Error::io(path, e))?;
+        let builder =
+            ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(path, e))?;
+        let builder = match keep {
+            Some(keep) => {
+                let roots: Vec<usize> = builder
+                    .schema()
+                    .fields()
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, f)| keep(f.name()))
+                    .map(|(i, _)| i)
+                    .collect();
+                let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
+                builder.with_projection(mask)
+            }
+            None => builder,
+        };
+        builder
+            .with_batch_size(4096)
+            .build()
+            .map_err(|e| Error::parquet(path, e))
+    })
+}
+
+fn next_batch(path: &Path, reader: &mut ParquetRecordBatchReader) -> Result<Option<RecordBatch>> {
+    guarded(path, || match reader.next() {
+        None => Ok(None),
+        Some(Ok(b)) => Ok(Some(b)),
+        Some(Err(e)) => Err(Error::arrow(path, e)),
+    })
+}
+
+fn read_all(path: &Path, keep: Option<&dyn Fn(&str) -> bool>) -> Result<Vec<RecordBatch>> {
+    let mut r = open_parquet(path, keep)?;
+    let mut out = Vec::new();
+    while let Some(b) = next_batch(path, &mut r)? {
+        out.push(b);
+    }
+    Ok(out)
+}
+
+fn column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a ArrayRef> {
+    batch
+        .column_by_name(name)
+        .ok_or_else(|| Error::format(path, format!("column {name:?} is missing")))
+}
+
+/// Any integer column as i64 (no nulls).
+fn ints(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<i64>> {
+    use arrow_array::types::*;
+    if a.null_count() > 0 {
+        return Err(Error::format(path, format!("column {name:?} has nulls")));
+    }
+    macro_rules! prim {
+        ($t:ty) => {
+            a.as_primitive::<$t>()
+                .values()
+                .iter()
+                .map(|&v| v as i64)
+                .collect()
+        };
+    }
+    Ok(match a.data_type() {
+        DataType::Int64 => prim!(Int64Type),
+        DataType::Int32 => prim!(Int32Type),
+        DataType::Int16 => prim!(Int16Type),
+        DataType::Int8 => prim!(Int8Type),
+        DataType::UInt32 => prim!(UInt32Type),
+        DataType::UInt16 => prim!(UInt16Type),
+        DataType::UInt8 => prim!(UInt8Type),
+        DataType::UInt64 => {
+            let v = a.as_primitive::<UInt64Type>().values();
+            v.iter()
+                .map(|&x| {
+                    i64::try_from(x)
+                        .map_err(|_| Error::format(path, format!("column {name:?}: {x} too large")))
+                })
+                .collect::<Result<_>>()?
+        }
+        t => {
+            return Err(Error::format(
+                path,
+                format!("column {name:?} is {t}, expected an integer"),
+            ))
+        }
+    })
+}
+
+fn non_negative(path: &Path, name: &str, v: Vec<i64>) -> Result<Vec<u64>> {
+    v.into_iter()
+        .map(|x| {
+            u64::try_from(x).map_err(|_| Error::format(path, format!("column {name:?}: {x} < 0")))
+        })
+        .collect()
+}
+
+/// A float column (float32 or float64) as f32.
+fn floats(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<f32>> {
+    if a.null_count() > 0 {
+        return Err(Error::format(path, format!("column {name:?} has nulls")));
+    }
+    match a.data_type() {
+        DataType::Float32 => Ok(a.as_primitive::<Float32Type>().values().to_vec()),
+        DataType::Float64 => Ok(a
+            .as_primitive::<Float64Type>()
+            .values()
+            .iter()
+            .map(|&v| v as f32)
+            .collect()),
+        t => Err(Error::format(
+            path,
+            format!("column {name:?} holds {t}, expected float32 or float64"),
+        )),
+    }
+}
+
+/// A vector column: fixed-size list, list or large list of floats, or a bare float column.
+fn vectors(path: &Path, name: &str, a: &dyn Array) -> Result<(usize, Vec<f32>)> {
+    if a.null_count() > 0 {
+        return Err(Error::format(
+            path,
+            format!("column {name:?} has null rows"),
+        ));
+    }
+    let rows: Vec<ArrayRef> = match a.data_type() {
+        DataType::Float32 | DataType::Float64 => return Ok((1, floats(path, name, a)?)),
+        DataType::FixedSizeList(_, n) => {
+            let l = a.as_fixed_size_list();
+            let dim = usize::try_from(*n).unwrap_or(0);
+            let child = floats(path, name, l.values().as_ref())?;
+            let start = l.offset() * dim;
+            let end = start + l.len() * dim;
+            let values = child.get(start..end).ok_or_else(|| {
+                Error::format(path, format!("column {name:?}: short list values"))
+            })?;
+            return Ok((dim, values.to_vec()));
+        }
+        DataType::List(_) => {
+            let l = a.as_list::<i32>();
+            (0..l.len()).map(|i| l.value(i)).collect()
+        }
+        DataType::LargeList(_) => {
+            let l = a.as_list::<i64>();
+            (0..l.len()).map(|i| l.value(i)).collect()
+        }
+        t => {
+            return Err(Error::format(
+                path,
+                format!("column {name:?} is {t}, expected a list of floats"),
+            ))
+        }
+    };
+    let dim = rows.first().map_or(0, |r| r.len());
+    let mut out = Vec::with_capacity(rows.len() * dim);
+    for (i, r) in rows.iter().enumerate() {
+        if r.len() != dim {
+            return Err(Error::format(
+                path,
+                format!(
+                    "column {name:?}: row {i} has {} values, row 0 has {dim}",
+                    r.len()
+                ),
+            ));
+        }
+        out.extend(floats(path, name, r.as_ref())?);
+    }
+    Ok((dim, out))
+}
+
+/// An image column: `struct{bytes, path}` (or bare binary) → bytes per row.
+fn images(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<Bytes>> {
+    let (bytes, nulls_from): (&dyn Array, &dyn Array) = match a.data_type() {
+        DataType::Struct(_) => {
+            let s = a.as_struct();
+            let b = s.column_by_name("bytes").ok_or_else(|| {
+                Error::format(path, format!("column {name:?} has no \"bytes\" field"))
+            })?;
+            (b.as_ref(), a)
+        }
+        _ => (a, a),
+    };
+    let missing = |i: usize| {
+        Error::format(
+            path,
+            format!("column {name:?}: frame {i} has no image bytes (path-only images are not supported)"),
+        )
+    };
+    let mut out = Vec::with_capacity(bytes.len());
+    macro_rules! collect {
+        ($arr:expr) => {{
+            let arr = $arr;
+            for i in 0..arr.len() {
+                if arr.is_null(i) || nulls_from.is_null(i) {
+                    return Err(missing(i));
+                }
+                out.push(Bytes::copy_from_slice(arr.value(i)));
+            }
+        }};
+    }
+    match bytes.data_type() {
+        DataType::Binary => collect!(bytes.as_binary::<i32>()),
+        DataType::LargeBinary => collect!(bytes.as_binary::<i64>()),
+        DataType::BinaryView => collect!(bytes.as_binary_view()),
+        t => {
+            return Err(Error::format(
+                path,
+                format!("column {name:?}: image bytes are {t}, expected binary"),
+            ))
+        }
+    }
+    Ok(out)
+}
+
+/// Any string-like column as owned strings (no nulls).
+fn strings(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<String>> {
+    if a.null_count() > 0 {
+        return Err(Error::format(path, format!("column {name:?} has nulls")));
+    }
+    Ok(match a.data_type() {
+        DataType::Utf8 => a
+            .as_string::<i32>()
+            .iter()
+            .flatten()
+            .map(str::to_owned)
+            .collect(),
+        DataType::LargeUtf8 => a
+            .as_string::<i64>()
+            .iter()
+            .flatten()
+            .map(str::to_owned)
+            .collect(),
+        DataType::Utf8View => a
+            .as_string_view()
+            .iter()
+            .flatten()
+            .map(str::to_owned)
+            .collect(),
+        t => {
+            return Err(Error::format(
+                path,
+                format!("column {name:?} is {t}, expected strings"),
+            ))
+        }
+    })
+}
+
+/// `list<string>` (or large list, or a bare string) per row.
+fn string_lists(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<Vec<String>>> {
+    let rows: Vec<ArrayRef> = match a.data_type() {
+        DataType::List(_) => {
+            let l = a.as_list::<i32>();
+            (0..l.len()).map(|i| l.value(i)).collect()
+        }
+        DataType::LargeList(_) => {
+            let l = a.as_list::<i64>();
+            (0..l.len()).map(|i| l.value(i)).collect()
+        }
+        _ => {
+            return Ok(strings(path, name, a)?
+                .into_iter()
+                .map(|s| vec![s])
+                .collect())
+        }
+    };
+    rows.iter()
+        .map(|r| strings(path, name, r.as_ref()))
+        .collect()
+}
+
+fn read_tasks(path: &Path) -> Result<Vec<String>> {
+    let batches = read_all(path, None)?;
+    let schema = match batches.first() {
+        Some(b) => b.schema(),
+        None => return Ok(Vec::new()),
+    };
+    // pandas stores the index as a column named after it, or `__index_level_0__` when
+    // unnamed (as LeRobot writes it); its metadata says which.
+    let pandas_index = schema
+        .metadata()
+        .get("pandas")
+        .and_then(|m| serde_json::from_str::<serde_json::Value>(m).ok())
+        .and_then(|m| m["index_columns"][0].as_str().map(str::to_owned));
+    let task_col = ["task".to_string(), "__index_level_0__".to_string()]
+        .into_iter()
+        .chain(pandas_index)
+        .find(|c| schema.column_with_name(c).is_some())
+        .ok_or_else(|| Error::format(path, "no task column (\"task\" or the pandas index)"))?;
+    let mut pairs = Vec::new();
+    for b in &batches {
+        let t = strings(path, &task_col, column(path, b, &task_col)?.as_ref())?;
+        let i = non_negative(
+            path,
+            "task_index",
+            ints(path, "task_index", column(path, b, "task_index")?.as_ref())?,
+        )?;
+        pairs.extend(i.into_iter().zip(t));
+    }
+    let mut tasks: Vec<Option<String>> = vec![None; pairs.len()];
+    for (i, t) in pairs {
+        match tasks.get_mut(i as usize) {
+            Some(slot @ None) => *slot = Some(t),
+            _ => {
+                return Err(Error::format(
+                    path,
+                    format!("task_index {i} is repeated or out of 0..{}", tasks.len()),
+                ))
+            }
+        }
+    }
+    tasks
+        .into_iter()
+        .map(|t| t.ok_or_else(|| Error::format(path, "task indices have gaps")))
+        .collect()
+}
+
+fn read_episodes(root: &Path) -> Result<Vec<EpisodeMeta>> {
+    let dir = layout::join(root, layout::EPISODES_DIR);
+    let mut files = Vec::new();
+    let chunks = std::fs::read_dir(&dir).map_err(|e| Error::io(&dir, e))?;
+    for chunk in chunks {
+        let chunk = chunk.map_err(|e| Error::io(&dir, e))?.path();
+        if !chunk.is_dir() {
+            continue;
+        }
+        for f in std::fs::read_dir(&chunk).map_err(|e| Error::io(&chunk, e))? {
+            let f = f.map_err(|e| Error::io(&chunk, e))?.path();
+            if f.extension().is_some_and(|e| e == "parquet") {
+                files.push(f);
+            }
+        }
+    }
+    // LeRobot's load_nested_dataset: sorted(glob("*/*.parquet")).
+    files.sort();
+    let mut out = Vec::new();
+    let keep = |name: &str| !name.starts_with("stats/");
+    for path in &files {
+        for b in read_all(path, Some(&keep))? {
+            let int = |name: &str| -> Result<Vec<u64>> {
+                non_negative(
+                    path,
+                    name,
+                    ints(path, name, column(path, &b, name)?.as_ref())?,
+                )
+            };
+            let ep = int("episode_index")?;
+            let chunk = int("data/chunk_index")?;
+            let file = int("data/file_index")?;
+            let from = int("dataset_from_index")?;
+            let to = int("dataset_to_index")?;
+            let length = match b.column_by_name("length") {
+                Some(_) => int("length")?,
+                None => to
+                    .iter()
+                    .zip(&from)
+                    .map(|(t, f)| t.saturating_sub(*f))
+                    .collect(),
+            };
+            let tasks = match b.column_by_name("tasks") {
+                Some(c) => string_lists(path, "tasks", c.as_ref())?,
+                None => vec![Vec::new(); b.num_rows()],
+            };
+            let metadata: Vec<Option<serde_json::Map<String, serde_json::Value>>> =
+                match b.column_by_name(METADATA_COLUMN) {
+                    Some(c) if c.null_count() == 0 => strings(path, METADATA_COLUMN, c.as_ref())?
+                        .iter()
+                        .map(|s| serde_json::from_str(s).ok())
+                        .collect(),
+                    _ => vec![None; b.num_rows()],
+                };
+            for i in 0..b.num_rows() {
+                if to[i] < from[i] || to[i] - from[i] != length[i] {
+                    return Err(Error::format(
+                        path,
+                        format!(
+                            "episode {}: dataset_from_index {} / dataset_to_index {} do not match length {}",
+                            ep[i], from[i], to[i], length[i]
+                        ),
+                    ));
+                }
+                out.push(EpisodeMeta {
+                    episode_index: ep[i],
+                    tasks: tasks[i].clone(),
+                    length: length[i],
+                    data_chunk_index: chunk[i],
+                    data_file_index: file[i],
+                    dataset_from_index: from[i],
+                    dataset_to_index: to[i],
+                    metadata: metadata[i].clone(),
+                });
+            }
+        }
+    }
+    out.sort_by_key(|e| e.episode_index);
+    if let Some(w) = out
+        .windows(2)
+        .find(|w| w[0].episode_index == w[1].episode_index)
+    {
+        return Err(Error::format(
+            dir,
+            format!("episode {} appears twice", w[0].episode_index),
+        ));
+    }
+    Ok(out)
+}
+
+/// Which data columns become what.
+#[derive(Debug, Clone)]
+struct ColumnPlan {
+    vectors: Vec<String>,
+    images: Vec<String>,
+}
+
+impl ColumnPlan {
+    fn new(info: &Info, options: ReadOptions) -> Self {
+        let mut plan = ColumnPlan {
+            vectors: vec![],
+            images: vec![],
+        };
+        for (key, f) in info.features.iter() {
+            if layout::DEFAULT_FEATURE_KEYS.contains(&key) {
+                continue;
+            }
+            match f.dtype.as_str() {
+                "image" if options.images => plan.images.push(key.to_string()),
+                "float32" | "float64" if f.shape.len() == 1 => plan.vectors.push(key.to_string()),
+                _ => {}
+            }
+        }
+        plan
+    }
+
+    fn wants(&self, name: &str) -> bool {
+        layout::DEFAULT_FEATURE_KEYS.contains(&name)
+            || self.vectors.iter().any(|k| k == name)
+            || self.images.iter().any(|k| k == name)
+    }
+}
+
+/// Iterator over the episodes of a dataset; see [`Dataset::read_episodes`].
+pub struct EpisodeReader {
+    files: VecDeque<PathBuf>,
+    plan: ColumnPlan,
+    episodes: Vec<EpisodeMeta>,
+    current: Option<(PathBuf, ParquetRecordBatchReader)>,
+    pending: Option<EpisodeData>,
+    ready: VecDeque<EpisodeData>,
+    failed: bool,
+}
+
+impl std::fmt::Debug for EpisodeReader {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EpisodeReader")
+            .field("files_left", &self.files.len())
+            .finish()
+    }
+}
+
+impl EpisodeReader {
+    /// Reads the given data files' index columns and the float columns `vectors` (no
+    /// images, no episodes table): the writer's second stats pass over its own files.
+    pub(crate) fn over_files(files: Vec<PathBuf>, vectors: Vec<String>) -> EpisodeReader {
+        EpisodeReader {
+            files: files.into(),
+            plan: ColumnPlan {
+                vectors,
+                images: vec![],
+            },
+            episodes: vec![],
+            current: None,
+            pending: None,
+            ready: VecDeque::new(),
+            failed: false,
+        }
+    }
+
+    fn step(&mut self) -> Result<Option<EpisodeData>> {
+        loop {
+            if let Some(ep) = self.ready.pop_front() {
+                return Ok(Some(ep));
+            }
+            if self.current.is_none() {
+                let Some(path) = self.files.pop_front() else {
+                    return Ok(None);
+                };
+                let plan = self.plan.clone();
+                let keep = move |name: &str| plan.wants(name);
+                let reader = open_parquet(&path, Some(&keep))?;
+                self.current = Some((path, reader));
+            }
+            let Some((path, reader)) = self.current.as_mut() else {
+                continue;
+            };
+            let path = path.clone();
+            match next_batch(&path, reader)? {
+                Some(batch) => self.add_batch(&path, &batch)?,
+                None => {
+                    // Episodes never span data files in v3.0.
+                    self.current = None;
+                    if let Some(ep) = self.pending.take() {
+                        self.finish_episode(&path, ep)?;
+                    }
+                }
+            }
+        }
+    }
+
+    fn finish_episode(&mut self, path: &Path, ep: EpisodeData) -> Result<()> {
+        if let Some(meta) = self
+            .episodes
+            .iter()
+            .find(|m| m.episode_index == ep.episode_index)
+        {
+            if meta.length != ep.len() as u64 {
+                return Err(Error::format(
+                    path,
+                    format!(
+                        "episode {} has {} frames, the episodes table says {}",
+                        ep.episode_index,
+                        ep.len(),
+                        meta.length
+                    ),
+                ));
+            }
+        }
+        self.ready.push_back(ep);
+        Ok(())
+    }
+
+    fn add_batch(&mut self, path: &Path, b: &RecordBatch) -> Result<()> {
+        let n = b.num_rows();
+        let ep = non_negative(
+            path,
+            "episode_index",
+            ints(
+                path,
+                "episode_index",
+                column(path, b, "episode_index")?.as_ref(),
+            )?,
+        )?;
+        let ts = floats(path, "timestamp", column(path, b, "timestamp")?.as_ref())?;
+        let fi = ints(
+            path,
+            "frame_index",
+            column(path, b, "frame_index")?.as_ref(),
+        )?;
+        let ix = ints(path, "index", column(path, b, "index")?.as_ref())?;
+        let ti = ints(path, "task_index", column(path, b, "task_index")?.as_ref())?;
+        let mut vecs = Vec::with_capacity(self.plan.vectors.len());
+        for key in &self.plan.vectors {
+            let (dim, values) = vectors(path, key, column(path, b, key)?.as_ref())?;
+            vecs.push((key.clone(), dim, values));
+        }
+        let mut imgs = Vec::with_capacity(self.plan.images.len());
+        for key in &self.plan.images {
+            imgs.push((
+                key.clone(),
+                images(path, key, column(path, b, key)?.as_ref())?,
+            ));
+        }
+        let mut start = 0;
+        while start < n {
+            let e = ep[start];
+            let end = (start..n).find(|&i| ep[i] != e).unwrap_or(n);
+            if self.pending.as_ref().is_some_and(|p| p.episode_index != e) {
+                if let Some(done) = self.pending.take() {
+                    self.finish_episode(path, done)?;
+                }
+            }
+            let p = self.pending.get_or_insert_with(|| EpisodeData {
+                episode_index: e,
+                vectors: vecs
+                    .iter()
+                    .map(|(k, d, _)| VectorData {
+                        key: k.clone(),
+                        dim: *d,
+                        values: vec![],
+                    })
+                    .collect(),
+                images: imgs
+                    .iter()
+                    .map(|(k, _)| ImageData {
+                        key: k.clone(),
+                        frames: vec![],
+                    })
+                    .collect(),
+                ..Default::default()
+            });
+            p.timestamps.extend_from_slice(&ts[start..end]);
+            p.frame_index.extend_from_slice(&fi[start..end]);
+            p.index.extend_from_slice(&ix[start..end]);
+            p.task_index.extend_from_slice(&ti[start..end]);
+            for (dst, (key, dim, values)) in p.vectors.iter_mut().zip(&vecs) {
+                if dst.dim != *dim {
+                    return Err(Error::format(
+                        path,
+                        format!(
+                            "column {key:?}: {dim} values per row here, {} before",
+                            dst.dim
+                        ),
+                    ));
+                }
+                dst.values
+                    .extend_from_slice(&values[start * dim..end * dim]);
+            }
+            for (dst, (_, frames)) in p.images.iter_mut().zip(&imgs) {
+                dst.frames.extend_from_slice(&frames[start..end]);
+            }
+            start = end;
+        }
+        Ok(())
+    }
+}
+
+impl Iterator for EpisodeReader {
+    type Item = Result<EpisodeData>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.failed {
+            return None;
+        }
+        match self.step() {
+            Ok(Some(ep)) => Some(Ok(ep)),
+            Ok(None) => None,
+            Err(e) => {
+                self.failed = true;
+                Some(Err(e))
+            }
+        }
+    }
+}
