@@ -68,7 +68,10 @@ def timed(cmd: list[str], stdout_json: bool, env: dict | None = None) -> dict:
         raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")
     m = re.search(r"Maximum resident set size \(kbytes\): (\d+)", report)
     f = re.search(r"Minor \(reclaiming a frame\) page faults: (\d+)", report)
-    out = {"wall_s": wall, "rss_kib": int(m.group(1)) if m else None, "minor_faults": int(f.group(1)) if f else None}
+    u = re.search(r"User time \(seconds\): ([0-9.]+)", report)
+    k = re.search(r"System time \(seconds\): ([0-9.]+)", report)
+    out = {"wall_s": wall, "rss_kib": int(m.group(1)) if m else None, "minor_faults": int(f.group(1)) if f else None,
+           "cpu_s": float(u.group(1)) + float(k.group(1)) if u and k else None}
     if stdout_json:
         out["json"] = json.loads(proc.stdout.strip().splitlines()[-1])
     return out
@@ -90,6 +93,7 @@ def run_bench_bin(bench_bin: str, mode: str, path: Path, repeat: int, min_second
     res = dict(runs[0]["json"])
     res["seconds"] = statistics.median(secs)
     res["seconds_all"] = secs
+    res["cpu_seconds"] = statistics.median(r["json"]["cpu_seconds"] for r in runs)
     res["rss_kib"] = max(r["rss_kib"] for r in runs)
     # faults of one pass (the first run's, divided by its passes)
     res["minor_faults"] = runs[0]["minor_faults"] // max(1, runs[0]["json"].get("passes", 1))
@@ -103,8 +107,10 @@ def row(kind, fmt, path, tool, res, total_messages, extra=None) -> dict:
     prefix = bool(res.get("prefix"))
     # A prefix read covers that fraction of the (time-uniform) log.
     frac = msgs / total_messages if prefix and total_messages else 1.0
+    cpu = res.get("cpu_seconds")
     r = {"workload": kind, "format": fmt, "path": str(path), "bytes": size, "tool": tool, "messages": msgs,
          "seconds": round(seconds, 4), "mb_per_s": size * frac / seconds / 1e6,
+         "cpu_seconds": cpu, "mb_per_cpu_s": size * frac / cpu / 1e6 if cpu else None,
          "msgs_per_s": msgs / seconds if msgs else None, "peak_rss_mib": res["rss_kib"] / 1024,
          "minor_faults": res.get("minor_faults"), "passes": res.get("passes", 1), "prefix": prefix}
     if extra:
@@ -130,12 +136,14 @@ def bench_log(args, kind: str, fmt: str, path: Path) -> list[dict]:
     ins = timed([args.quovla, "inspect", str(path)], False)
     say(f"quovla inspect {ins['wall_s']:.3f} s")
     rows.append(row(kind, fmt, path, "quovla inspect", {"seconds": ins["wall_s"], "messages": total,
+                                                       "cpu_seconds": ins["cpu_s"],
                                                        "rss_kib": ins["rss_kib"],
                                                        "minor_faults": ins["minor_faults"]}, total))
     if not args.skip_cat:
         cat = timed([args.quovla, "cat", str(path), "--json"], False)
         say(f"quovla cat --json {cat['wall_s']:.3f} s")
         rows.append(row(kind, fmt, path, "quovla cat --json", {"seconds": cat["wall_s"], "messages": total,
+                                                              "cpu_seconds": cat["cpu_s"],
                                                               "rss_kib": cat["rss_kib"],
                                                               "minor_faults": cat["minor_faults"]}, total))
     peers = ["rosbags"]
@@ -173,8 +181,8 @@ def bench_log(args, kind: str, fmt: str, path: Path) -> list[dict]:
 
 
 def fmt_table(rows: list[dict]) -> str:
-    head = ["workload", "format", "size MB", "tool", "messages", "s", "MB/s", "msgs/s", "peak RSS MiB",
-            "minor faults", "quovla÷this", "check"]
+    head = ["workload", "format", "size MB", "tool", "messages", "s", "cpu s", "MB/s", "msgs/s", "peak RSS MiB",
+            "minor faults", "quovla÷this", "(cpu)", "check"]
     lines = []
     by_file: dict[str, dict] = {}
     for r in rows:
@@ -183,9 +191,11 @@ def fmt_table(rows: list[dict]) -> str:
     table = []
     for r in rows:
         q = by_file.get(r["path"])
-        ratio = ""
+        ratio = ratio_cpu = ""
         if q and r is not q and not r["tool"].startswith(("quovla ", "diag:")):
             ratio = f"{q['mb_per_s'] / r['mb_per_s']:.2f}×"
+            if q.get("mb_per_cpu_s") and r.get("mb_per_cpu_s"):
+                ratio_cpu = f"{q['mb_per_cpu_s'] / r['mb_per_cpu_s']:.2f}×"
         check = ""
         if "check" in r and q and r is not q:
             want = q["check"]
@@ -197,11 +207,13 @@ def fmt_table(rows: list[dict]) -> str:
                 ok = abs(r["check"] - want) <= 1e-9 * max(1.0, abs(want))
                 check = "same" if ok else "DIFFERS"
         table.append([r["workload"], r["format"], f"{r['bytes'] / 1e6:.0f}", r["tool"] + (" [prefix]" if r["prefix"] else ""),
-                      f"{r['messages']}" if r["messages"] else "-", f"{r['seconds']:.3f}", f"{r['mb_per_s']:.1f}",
+                      f"{r['messages']}" if r["messages"] else "-", f"{r['seconds']:.3f}",
+                      f"{r['cpu_seconds']:.2f}" if r.get("cpu_seconds") is not None else "-", f"{r['mb_per_s']:.1f}",
                       f"{r['msgs_per_s']:,.0f}" if r["msgs_per_s"] else "-", f"{r['peak_rss_mib']:.0f}",
-                      f"{r['minor_faults']:,}" if r.get("minor_faults") is not None else "-", ratio, check])
+                      f"{r['minor_faults']:,}" if r.get("minor_faults") is not None else "-", ratio, ratio_cpu,
+                      check])
     widths = [max(len(h), *(len(t[i]) for t in table)) for i, h in enumerate(head)]
-    right = {2, 4, 5, 6, 7, 8, 9, 10}
+    right = {2, 4, 5, 6, 7, 8, 9, 10, 11, 12}
     def line(cells):
         return "  ".join(c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
     lines.append(line(head))
@@ -213,6 +225,20 @@ def fmt_table(rows: list[dict]) -> str:
         prev = (t[0], t[1])
         lines.append(line(t))
     return "\n".join(lines)
+
+
+LEGEND = """\
+s: wall seconds per pass (quovla decode/read, bare zstd: median of the runs, each repeating whole passes
+  for at least --min-seconds). cpu s: CPU seconds (user + system, all threads) of the same work.
+quovla÷this: quovla decode's MB/s (file bytes per second) divided by this row's; (cpu): the same by CPU
+  time, which is steadier than wall time on a shared machine.
+[prefix]: the reader stopped after the first messages (log-time order); its MB/s is the file's bytes
+  scaled by the fraction of messages it read.
+check: quovla's walk sum (numbers + string and byte-array lengths) equals the peer's over the same
+  messages ('same'): both sides touched the same values.
+minor faults: page faults of one pass (fresh memory the kernel had to zero and map).
+diag: the quovla decode binary with GLIBC_TUNABLES={env}
+  (glibc keeps freed buffers instead of unmapping / trimming them): the cost of per-chunk fresh memory."""
 
 
 def targets(rows: list[dict]) -> list[dict]:
@@ -227,13 +253,18 @@ def targets(rows: list[dict]) -> list[dict]:
         if q["workload"] == "joint1k" and "python rosbags" in tools:
             p = tools["python rosbags"]
             ratio = q["msgs_per_s"] / p["msgs_per_s"]
-            out.append({"target": f"joint1k {q['format']}: quovla decode ≥ 20× python rosbags (msgs/s)",
-                        "value": round(ratio, 2), "goal": 20.0, "met": ratio >= 20.0})
+            g = {"target": f"joint1k {q['format']}: quovla decode ≥ 20× python rosbags (msgs/s)",
+                 "value": round(ratio, 2), "goal": 20.0, "met": ratio >= 20.0}
+            if q.get("mb_per_cpu_s") and p.get("mb_per_cpu_s"):
+                g["value_cpu"] = round(q["mb_per_cpu_s"] / p["mb_per_cpu_s"], 2)
+            out.append(g)
         bz = tools.get("bare zstd (chunks only)")
         if q["workload"] == "images" and bz:
             ratio = q["mb_per_s"] / bz["mb_per_s"]
             goal = {"target": f"images {q['format']}: quovla decode ≥ 70 % of bare zstd of the same chunks",
                     "value": round(ratio, 3), "goal": 0.70, "met": ratio >= 0.70}
+            if q.get("mb_per_cpu_s") and bz.get("mb_per_cpu_s"):
+                goal["value_cpu"] = round(q["mb_per_cpu_s"] / bz["mb_per_cpu_s"], 3)
             diag = tools.get("diag: quovla decode, malloc keeps memory")
             if diag:
                 goal["diag_value_malloc_keeps_memory"] = round(diag["mb_per_s"] / bz["mb_per_s"], 3)
@@ -293,18 +324,11 @@ def main() -> int:
     print()
     print(table)
     print()
-    print("s: seconds per pass (quovla decode/read and bare zstd: median of the runs, each repeating whole passes")
-    print("  for at least --min-seconds). quovla÷this: quovla decode MB/s (file bytes per second) divided by this")
-    print("  row's; a [prefix] row read only the first messages (log-time order) and its MB/s is the file's bytes")
-    print("  scaled by the fraction of messages it read. check: quovla's walk sum (numbers + string and byte-array")
-    print("  lengths) equals the peer's over the same messages ('same'), i.e. both sides touched the same values.")
-    print("  minor faults: page faults of one pass (fresh memory the kernel had to zero and map).")
-    print(f"  diag: the same bench binary with GLIBC_TUNABLES={GLIBC_NO_RETURN} (glibc keeps freed")
-    print("  buffers instead of unmapping/trimming them), to show the cost of per-chunk fresh allocations.")
+    print(LEGEND.format(env=GLIBC_NO_RETURN))
     load_end = os.getloadavg()
     print(f"load average (1 min) at start {load_start[0]:.2f}, at end {load_end[0]:.2f}; {os.cpu_count()} CPUs")
     for g in goals:
-        extra = ""
+        extra = f" (by CPU time: {g['value_cpu']})" if "value_cpu" in g else ""
         if "diag_value_malloc_keeps_memory" in g:
             extra = f" (diag, malloc keeping freed memory: {g['diag_value_malloc_keeps_memory']})"
         print(f"{'MET ' if g['met'] else 'MISS'}  {g['target']}: {g['value']}{extra}")

@@ -140,14 +140,16 @@ def main() -> int:
     import mcap_ros2.decoder  # noqa: F401
 
     start = time.perf_counter()
+    cpu_start = time.process_time()
     fn = read_rosbags if args.tool == "rosbags" else read_mcap
     n, payload, acc, prefix, total = fn(args.path, args.touch == "full", start + args.max_seconds,
                                         args.max_messages)
     seconds = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start
     print(json.dumps({
         "tool": f"python-{args.tool}", "mode": f"decode-touch-{args.touch}", "path": str(args.path),
         "bytes": disk_bytes(args.path), "messages": n, "messages_total": total, "prefix": prefix,
-        "seconds": round(seconds, 6), "payload_bytes": payload, "sum": acc, "vmhwm_kib": vmhwm_kib(),
+        "seconds": round(seconds, 6), "cpu_seconds": round(cpu, 3), "payload_bytes": payload, "sum": acc, "vmhwm_kib": vmhwm_kib(),
         "pid": os.getpid(),
     }))
     return 0

@@ -35,8 +35,11 @@ fuzz_target!(|data: &[u8]| {
     let details = log.details();
     let _ = log.channels();
     // `chunk_count` is what the index (or the walk) listed: each of those is one segment read.
-    let bound = (data.len() as u64 / MIN_MESSAGE_RECORD)
-        .saturating_add(details.chunk_count.saturating_mul(RECORD_LIMIT / MIN_MESSAGE_RECORD));
+    let bound = (data.len() as u64 / MIN_MESSAGE_RECORD).saturating_add(
+        details
+            .chunk_count
+            .saturating_mul(RECORD_LIMIT / MIN_MESSAGE_RECORD),
+    );
     let Ok(messages) = log.messages() else {
         return;
     };

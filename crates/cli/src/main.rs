@@ -10,6 +10,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod cat;
+mod convert;
 mod inspect;
 mod timefmt;
 
@@ -48,6 +49,12 @@ enum Command {
         #[arg(long = "msg-path", value_name = "DIR")]
         msg_path: Vec<PathBuf>,
     },
+    /// Convert logs into a LeRobot v3.0 frame dataset (time-synced at a fixed fps, one episode
+    /// per log by default), with exact stats and a sync report.
+    Convert(convert::ConvertArgs),
+    /// Join shard datasets (`convert --shard K/N`) into one, byte-identical to a single
+    /// conversion of all inputs.
+    Merge(convert::MergeArgs),
 }
 
 fn main() -> ExitCode {
@@ -60,6 +67,8 @@ fn main() -> ExitCode {
             json,
             msg_path,
         } => cat::run(&path, &topics, json, &msg_path),
+        Command::Convert(args) => convert::run_convert(&args),
+        Command::Merge(args) => convert::run_merge(&args),
     };
     match result {
         Ok(code) => code,

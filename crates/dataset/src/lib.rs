@@ -45,14 +45,21 @@
 //! # }
 //! ```
 
+pub mod chunk;
 mod error;
 pub mod layout;
 mod reader;
+pub mod restats;
 mod schema;
+mod sha256;
 mod spec;
 pub mod stats;
 mod writer;
 
+pub use chunk::{
+    build_chunks, ChunkDataset, ChunkError, ChunkInfo, ChunkOptions, ChunkSummary, Split,
+    StatsSource,
+};
 pub use error::{Error, Result};
 pub use layout::{FeatureInfo, Features, Info};
 pub use reader::{
@@ -62,4 +69,6 @@ pub use spec::{
     CameraFeature, DatasetSpec, Episode, ImageFormat, VectorFeature, WriteOptions, ACTION_KEY,
     IMAGE_KEY_PREFIX, STATE_KEY,
 };
+pub use restats::{compute_stats, restats, DatasetStats, RestatsSummary, NORM_STATS_PATH};
+pub use sha256::sha256_hex;
 pub use writer::{DatasetSummary, DatasetWriter, EpisodeIndex};

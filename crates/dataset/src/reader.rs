@@ -269,7 +269,7 @@ impl Dataset {
 }
 
 /// Runs a Parquet call, turning a decoder panic into an error naming the file.
-fn guarded<T>(path: &Path, f: impl FnOnce() -> Result<T>) -> Result<T> {
+pub(crate) fn guarded<T>(path: &Path, f: impl FnOnce() -> Result<T>) -> Result<T> {
     match std::panic::catch_unwind(AssertUnwindSafe(f)) {
         Ok(r) => r,
         Err(_) => Err(Error::format(
@@ -280,7 +280,7 @@ fn guarded<T>(path: &Path, f: impl FnOnce() -> Result<T>) -> Result<T> {
 }
 
 /// Opens a Parquet file, reading the root columns `keep` selects (all when `None`).
-fn open_parquet(
+pub(crate) fn open_parquet(
     path: &Path,
     keep: Option<&dyn Fn(&str) -> bool>,
 ) -> Result<ParquetRecordBatchReader> {
@@ -310,7 +310,7 @@ fn open_parquet(
     })
 }
 
-fn next_batch(path: &Path, reader: &mut ParquetRecordBatchReader) -> Result<Option<RecordBatch>> {
+pub(crate) fn next_batch(path: &Path, reader: &mut ParquetRecordBatchReader) -> Result<Option<RecordBatch>> {
     guarded(path, || match reader.next() {
         None => Ok(None),
         Some(Ok(b)) => Ok(Some(b)),
@@ -318,7 +318,7 @@ fn next_batch(path: &Path, reader: &mut ParquetRecordBatchReader) -> Result<Opti
     })
 }
 
-fn read_all(path: &Path, keep: Option<&dyn Fn(&str) -> bool>) -> Result<Vec<RecordBatch>> {
+pub(crate) fn read_all(path: &Path, keep: Option<&dyn Fn(&str) -> bool>) -> Result<Vec<RecordBatch>> {
     let mut r = open_parquet(path, keep)?;
     let mut out = Vec::new();
     while let Some(b) = next_batch(path, &mut r)? {
@@ -327,14 +327,14 @@ fn read_all(path: &Path, keep: Option<&dyn Fn(&str) -> bool>) -> Result<Vec<Reco
     Ok(out)
 }
 
-fn column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a ArrayRef> {
+pub(crate) fn column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a ArrayRef> {
     batch
         .column_by_name(name)
         .ok_or_else(|| Error::format(path, format!("column {name:?} is missing")))
 }
 
 /// Any integer column as i64 (no nulls).
-fn ints(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<i64>> {
+pub(crate) fn ints(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<i64>> {
     use arrow_array::types::*;
     if a.null_count() > 0 {
         return Err(Error::format(path, format!("column {name:?} has nulls")));
@@ -383,7 +383,7 @@ fn non_negative(path: &Path, name: &str, v: Vec<i64>) -> Result<Vec<u64>> {
 }
 
 /// A float column (float32 or float64) as f32.
-fn floats(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<f32>> {
+pub(crate) fn floats(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<f32>> {
     if a.null_count() > 0 {
         return Err(Error::format(path, format!("column {name:?} has nulls")));
     }
@@ -403,7 +403,7 @@ fn floats(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<f32>> {
 }
 
 /// A vector column: fixed-size list, list or large list of floats, or a bare float column.
-fn vectors(path: &Path, name: &str, a: &dyn Array) -> Result<(usize, Vec<f32>)> {
+pub(crate) fn vectors(path: &Path, name: &str, a: &dyn Array) -> Result<(usize, Vec<f32>)> {
     if a.null_count() > 0 {
         return Err(Error::format(
             path,
@@ -456,7 +456,7 @@ fn vectors(path: &Path, name: &str, a: &dyn Array) -> Result<(usize, Vec<f32>)> 
 }
 
 /// An image column: `struct{bytes, path}` (or bare binary) → bytes per row.
-fn images(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<Bytes>> {
+pub(crate) fn images(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<Bytes>> {
     let (bytes, nulls_from): (&dyn Array, &dyn Array) = match a.data_type() {
         DataType::Struct(_) => {
             let s = a.as_struct();
@@ -500,7 +500,7 @@ fn images(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<Bytes>> {
 }
 
 /// Any string-like column as owned strings (no nulls).
-fn strings(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<String>> {
+pub(crate) fn strings(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<String>> {
     if a.null_count() > 0 {
         return Err(Error::format(path, format!("column {name:?} has nulls")));
     }

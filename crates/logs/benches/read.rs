@@ -15,7 +15,8 @@
 //! Prints one JSON line: `{"tool", "mode", "path", "bytes", "messages", "seconds", ...}`.
 //! `bytes` is the size on disk (all files of a ROS2 bag folder); `seconds` is the wall time of
 //! one pass, from before `open` to after the last message (process start and exit are not
-//! included; with several `passes`, their mean). `sum + len` is the checksum a peer compares.
+//! included; with several `passes`, their mean); `cpu_seconds` the CPU time (user + system, all
+//! threads) of one pass. `sum + len` is the checksum a peer compares.
 //!
 //! What "decode" touches, so that nothing is optimized away and the Python peers
 //! (`bench/py_read.py`) can do the same work: every field of every message is visited; numbers
@@ -112,6 +113,28 @@ fn json_str(s: &str) -> String {
 
 type Fallible<T> = Result<T, Box<dyn std::error::Error>>;
 
+/// CPU time (user + system, all threads) of this process so far, from `/proc/self/stat`, in
+/// seconds (10 ms ticks); 0 where that file is unreadable. On a shared machine it is steadier
+/// than wall time, which also counts the time other processes held the cores.
+fn cpu_seconds() -> f64 {
+    const TICKS_PER_SECOND: f64 = 100.0; // USER_HZ, fixed by the Linux ABI
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // Fields after the parenthesised command name: state is the first, utime the 12th.
+    let Some((_, rest)) = stat.rsplit_once(')') else {
+        return 0.0;
+    };
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
+    (tick(11) + tick(12)) / TICKS_PER_SECOND
+}
+
 /// What one pass over a log found.
 #[derive(Default)]
 struct Pass {
@@ -146,6 +169,7 @@ fn read_pass(path: &Path, decode: bool, check_at: u64) -> Fallible<(Pass, quovla
 /// Passes over the log until `min_seconds` have gone by (at least one); reports the time of
 /// one pass (the mean).
 fn read_log(path: &Path, decode: bool, opts: &Opts) -> Fallible<String> {
+    let cpu_start = cpu_seconds();
     let start = Instant::now();
     let mut passes = 0u32;
     let (pass, format) = loop {
@@ -156,17 +180,19 @@ fn read_log(path: &Path, decode: bool, opts: &Opts) -> Fallible<String> {
         }
     };
     let seconds = start.elapsed().as_secs_f64() / f64::from(passes);
+    let cpu = (cpu_seconds() - cpu_start) / f64::from(passes);
     let check_at = pass
         .check_at
         .map_or("null".to_string(), |c| format!("{c:e}"));
     Ok(format!(
-        "{{\"tool\":\"quovla-logs\",\"mode\":\"{}\",\"path\":{},\"format\":\"{}\",\"bytes\":{},\"messages\":{},\"seconds\":{:.6},\"passes\":{},\"payload_bytes\":{},\"sum\":{:e},\"len\":{},\"fields\":{},\"check_at\":{},\"check_at_messages\":{}}}",
+        "{{\"tool\":\"quovla-logs\",\"mode\":\"{}\",\"path\":{},\"format\":\"{}\",\"bytes\":{},\"messages\":{},\"seconds\":{:.6},\"cpu_seconds\":{:.3},\"passes\":{},\"payload_bytes\":{},\"sum\":{:e},\"len\":{},\"fields\":{},\"check_at\":{},\"check_at_messages\":{}}}",
         if decode { "decode" } else { "read" },
         json_str(&path.display().to_string()),
         format,
         disk_bytes(path),
         pass.messages,
         seconds,
+        cpu,
         passes,
         pass.payload,
         pass.touch.sum,
@@ -195,6 +221,7 @@ fn le_u64(b: &[u8], at: usize) -> Fallible<u64> {
 /// each chunk record into a reused buffer and zstd-decompress its records into another reused
 /// buffer. No CRC, no record parsing, no allocation per chunk once the buffers have grown.
 fn bare_zstd(path: &Path, opts: &Opts) -> Fallible<String> {
+    let cpu_start = cpu_seconds();
     let start = Instant::now();
     let mut passes = 0u32;
     let line = loop {
@@ -205,8 +232,9 @@ fn bare_zstd(path: &Path, opts: &Opts) -> Fallible<String> {
         }
     };
     let seconds = start.elapsed().as_secs_f64() / f64::from(passes);
+    let cpu = (cpu_seconds() - cpu_start) / f64::from(passes);
     Ok(format!(
-        "{{\"tool\":\"bare-zstd\",\"mode\":\"bare-zstd\",\"path\":{},\"format\":\"mcap\",\"messages\":0,\"seconds\":{seconds:.6},\"passes\":{passes},{line}}}",
+        "{{\"tool\":\"bare-zstd\",\"mode\":\"bare-zstd\",\"path\":{},\"format\":\"mcap\",\"messages\":0,\"seconds\":{seconds:.6},\"cpu_seconds\":{cpu:.3},\"passes\":{passes},{line}}}",
         json_str(&path.display().to_string()),
     ))
 }

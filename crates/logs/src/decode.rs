@@ -13,7 +13,12 @@ use crate::{Channel, LogError, Message};
 #[derive(Default)]
 pub struct Decoder {
     msg_path: Option<MsgPath>,
-    schemas: HashMap<(u64, String), Result<Arc<Schema>, Arc<LogError>>>,
+    /// By channel id (unique inside a log), checked against the type so that a decoder reused
+    /// across logs cannot apply a stale schema.
+    schemas: HashMap<u64, (String, Result<Arc<Schema>, Arc<LogError>>)>,
+    /// The last channel seen and its schema: consecutive messages mostly share a channel, and
+    /// an `Arc` identity check is cheaper than hashing.
+    last: Option<(Arc<Channel>, Arc<Schema>)>,
 }
 
 impl Decoder {
@@ -27,20 +32,36 @@ impl Decoder {
         Self {
             msg_path: (!dirs.is_empty()).then(|| MsgPath::new(dirs)),
             schemas: HashMap::new(),
+            last: None,
         }
     }
 
     /// The compiled schema of `channel` (cached; a failure is cached and repeated too).
     pub fn schema(&mut self, channel: &Channel) -> Result<Arc<Schema>, LogError> {
-        let key = (channel.id, channel.topic.clone());
-        if let Some(cached) = self.schemas.get(&key) {
+        if let Some((_, cached)) = self
+            .schemas
+            .get(&channel.id)
+            .filter(|(message_type, _)| *message_type == channel.message_type)
+        {
             return cached.clone().map_err(|e| rewrap(&e));
         }
         let compiled = compile(channel, self.msg_path.as_ref())
             .map(Arc::new)
             .map_err(Arc::new);
-        self.schemas.insert(key, compiled.clone());
+        self.schemas
+            .insert(channel.id, (channel.message_type.clone(), compiled.clone()));
         compiled.map_err(|e| rewrap(&e))
+    }
+
+    fn schema_of(&mut self, channel: &Arc<Channel>) -> Result<Arc<Schema>, LogError> {
+        if let Some((last_channel, schema)) = &self.last {
+            if Arc::ptr_eq(last_channel, channel) {
+                return Ok(schema.clone());
+            }
+        }
+        let schema = self.schema(channel)?;
+        self.last = Some((channel.clone(), schema.clone()));
+        Ok(schema)
     }
 
     /// Decodes `message` into a value tree borrowing from its payload.
@@ -55,7 +76,7 @@ impl Decoder {
                     source,
                 }
             })?;
-        let schema = self.schema(channel)?;
+        let schema = self.schema_of(channel)?;
         schema
             .decode(&message.data, encoding)
             .map_err(|source| LogError::Decode {

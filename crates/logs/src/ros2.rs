@@ -605,7 +605,9 @@ fn sqlite_stream(
             .map(|(id, _)| *id)
             .collect()
     });
-    let (sender, receiver) = sync_channel::<Result<Message, LogError>>(64);
+    // Batches, not single messages, cross the channel: a send per message costs more than
+    // SQLite's own work per row.
+    let (sender, receiver) = sync_channel::<Result<Vec<Message>, LogError>>(4);
     let thread_path = path.clone();
     std::thread::Builder::new()
         .name("quovla-sqlite".into())
@@ -614,9 +616,15 @@ fn sqlite_stream(
                 path: thread_path.clone(),
                 source,
             };
+            // Messages read but not yet sent; on an error they go out before it.
+            let mut batch: Vec<Message> = Vec::with_capacity(BATCH_MESSAGES);
             let run =
-                || -> Result<(), LogError> {
+                |batch: &mut Vec<Message>| -> Result<(), LogError> {
                     let conn = open_sqlite(&thread_path).map_err(sql_error)?;
+                    // Reading through a memory map saves a copy per page; the file is
+                    // immutable for us, so this is safe.
+                    let _ = conn.execute_batch("PRAGMA mmap_size = 1073741824;");
+                    let mut batch_bytes = 0usize;
                     let mut sql = String::from("SELECT topic_id, timestamp, data FROM messages");
                     if let Some(ids) = &ids {
                         let list: Vec<String> = ids.iter().map(|i| i.to_string()).collect();
@@ -653,26 +661,55 @@ fn sqlite_stream(
                             publish_time_ns: time,
                             data,
                         };
-                        if sender.send(Ok(message)).is_err() {
-                            return Ok(()); // the reader stopped listening
+                        batch_bytes += message.data.len();
+                        batch.push(message);
+                        if batch.len() >= BATCH_MESSAGES || batch_bytes >= BATCH_BYTES {
+                            let full = std::mem::replace(batch, Vec::with_capacity(BATCH_MESSAGES));
+                            batch_bytes = 0;
+                            if sender.send(Ok(full)).is_err() {
+                                return Ok(()); // the reader stopped listening
+                            }
                         }
                     }
                     Ok(())
                 };
-            if let Err(e) = run() {
+            let result = run(&mut batch);
+            if !batch.is_empty() && sender.send(Ok(batch)).is_err() {
+                return;
+            }
+            if let Err(e) = result {
                 let _ = sender.send(Err(e));
             }
         })
         .map_err(io_error(&path))?;
-    Ok(ReceiverIter(receiver))
+    Ok(ReceiverIter {
+        receiver,
+        current: Vec::new().into_iter(),
+    })
 }
 
-struct ReceiverIter(Receiver<Result<Message, LogError>>);
+/// Messages per batch handed from the SQLite thread, and the bytes at which a batch is sent
+/// early (image topics), bounding what is in flight to a few batches.
+const BATCH_MESSAGES: usize = 512;
+const BATCH_BYTES: usize = 16 << 20;
+
+struct ReceiverIter {
+    receiver: Receiver<Result<Vec<Message>, LogError>>,
+    current: std::vec::IntoIter<Message>,
+}
 
 impl Iterator for ReceiverIter {
     type Item = Result<Message, LogError>;
     fn next(&mut self) -> Option<Self::Item> {
-        self.0.recv().ok()
+        loop {
+            if let Some(message) = self.current.next() {
+                return Some(Ok(message));
+            }
+            match self.receiver.recv().ok()? {
+                Ok(batch) => self.current = batch.into_iter(),
+                Err(e) => return Some(Err(e)),
+            }
+        }
     }
 }
 
