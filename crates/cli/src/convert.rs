@@ -408,7 +408,7 @@ fn write_report(root: &Path, reports: &SyncReportFile) -> anyhow::Result<()> {
 fn spec_from_dataset(dataset: &quovla_dataset::Dataset) -> anyhow::Result<DatasetSpec> {
     let info = dataset.info();
     let mut spec = DatasetSpec {
-        fps: info.fps as u32,
+        fps: info.fps,
         robot_type: info.robot_type.clone(),
         state: None,
         action: None,

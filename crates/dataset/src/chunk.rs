@@ -77,8 +77,9 @@ pub const ACTIONS_COLUMN: &str = "actions";
 pub const PAD_COLUMN: &str = "action_is_pad";
 /// The integer id columns, in column order.
 pub const ID_COLUMNS: [&str; 4] = ["episode_index", "frame_index", "index", "task_index"];
-/// zstd level of every column: level 3 (zstd's default) finds the window-to-window matches
-/// as well as higher levels here and is several times faster than them.
+/// zstd level of every column. Level 1 finds the window-to-window matches as well as level 3
+/// (measured: 30.6 vs 32.7 bytes per row for the action column of the `chunk_size` test's
+/// dataset) and is the fastest.
 const ZSTD_LEVEL: i32 = 1;
 /// Rows are built and handed to Parquet in batches of about this many action bytes.
 const BATCH_ACTION_BYTES: usize = 8 << 20;

@@ -9,13 +9,16 @@ use quovla_rosmsg::{Dialect, MsgPath, Schema, Value, WireEncoding};
 
 use crate::{Channel, LogError, Message};
 
+/// A compiled schema, or why it could not be compiled (kept so the error repeats cheaply).
+type Compiled = Result<Arc<Schema>, Arc<LogError>>;
+
 /// Compiles each channel's definition once and decodes its messages.
 #[derive(Default)]
 pub struct Decoder {
     msg_path: Option<MsgPath>,
     /// By channel id (unique inside a log), checked against the type so that a decoder reused
     /// across logs cannot apply a stale schema.
-    schemas: HashMap<u64, (String, Result<Arc<Schema>, Arc<LogError>>)>,
+    schemas: HashMap<u64, (String, Compiled)>,
     /// The last channel seen and its schema: consecutive messages mostly share a channel, and
     /// an `Arc` identity check is cheaper than hashing.
     last: Option<(Arc<Channel>, Arc<Schema>)>,

@@ -700,6 +700,8 @@ impl McapLog {
             segments,
             registry: self.registry.clone(),
             wanted,
+            raw: Vec::new(),
+            zstd: None,
         };
         let merge = TimeMerge::new(batches);
         let trailing = self.trailing_error.clone();
@@ -788,52 +790,6 @@ pub(crate) fn check_record(opcode: u8, body: &[u8]) -> Result<(), String> {
     Ok(())
 }
 
-/// For a chunk record (prefix included) without compression, checks that the records in its
-/// data each fit in what is left of that data, as the mcap `LinearReader` does not: it reads an
-/// uncompressed chunk's records straight from the file and subtracts each record's length from
-/// the chunk's remaining bytes, which underflows (a panic under overflow checks, else records
-/// read from past the chunk) when a record claims more than the chunk has left. Compressed
-/// chunks pass: there the decompressor bounds every record by the uncompressed size.
-fn check_uncompressed_chunk(record: &[u8]) -> Result<(), String> {
-    let body = record.get(RECORD_PREFIX as usize..).unwrap_or_default();
-    let mut r = FieldReader { body, pos: 0 };
-    r.skip(28, "chunk header")?;
-    if r.u32("chunk compression")? != 0 {
-        return Ok(());
-    }
-    let data_len = r.u64("chunk data length")?;
-    let data = match usize::try_from(data_len) {
-        // The reader itself refuses a data length longer than the record.
-        Ok(n) if n <= body.len() - r.pos => &body[r.pos..r.pos + n],
-        _ => return Ok(()),
-    };
-    let mut pos = 0usize;
-    while pos < data.len() {
-        let left = data.len() - pos;
-        if left < RECORD_PREFIX as usize {
-            return Err(format!(
-                "the last {left} bytes of the uncompressed chunk's data are too few for a record \
-                 (opcode and length take 9)"
-            ));
-        }
-        let mut len_bytes = [0u8; 8];
-        len_bytes.copy_from_slice(&data[pos + 1..pos + 9]);
-        let len = u64::from_le_bytes(len_bytes);
-        let room = left - RECORD_PREFIX as usize;
-        match usize::try_from(len) {
-            Ok(len) if len <= room => pos += RECORD_PREFIX as usize + len,
-            _ => {
-                return Err(format!(
-                    "record with opcode 0x{:02x} at byte {pos} of the uncompressed chunk's data \
-                     claims {len} bytes but only {room} remain in the chunk",
-                    data[pos]
-                ))
-            }
-        }
-    }
-    Ok(())
-}
-
 /// A cursor over a record body for [`check_record`]: only lengths are read, nothing is copied.
 struct FieldReader<'b> {
     body: &'b [u8],
@@ -914,6 +870,10 @@ struct SegmentBatches<'a> {
     segments: Vec<Segment>,
     registry: Registry,
     wanted: Option<HashSet<String>>,
+    /// The raw bytes of the segment being loaded, reused from segment to segment (the
+    /// decompressed data cannot be reused: messages share it).
+    raw: Vec<u8>,
+    zstd: Option<zstd::bulk::Decompressor<'static>>,
 }
 
 impl BatchSource<Message, LogError> for SegmentBatches<'_> {
@@ -928,95 +888,318 @@ impl BatchSource<Message, LogError> for SegmentBatches<'_> {
     fn load(&mut self, i: usize) -> Result<Vec<Message>, LogError> {
         let segment = self.segments[i].clone();
         let log = self.log;
-        let bytes = read_vec_at(log.source.as_ref(), segment.offset, segment.length)
-            .map_err(crate::error::io_error(&log.path))?;
-        if !segment.loose {
-            check_uncompressed_chunk(&bytes)
-                .map_err(|problem| log.structure_error(segment.offset, problem))?;
+        let len = usize::try_from(segment.length)
+            .map_err(|_| log.structure_error(segment.offset, "segment too large".into()))?;
+        if segment
+            .offset
+            .checked_add(segment.length)
+            .is_none_or(|end| end > log.source.len())
+        {
+            return Err(log.structure_error(
+                segment.offset,
+                "segment runs past the end of the file".into(),
+            ));
         }
+        let mut raw = std::mem::take(&mut self.raw);
+        raw.resize(len, 0);
+        log.source
+            .read_exact_at(&mut raw, segment.offset)
+            .map_err(crate::error::io_error(&log.path))?;
+        let result = if segment.loose {
+            self.loose_messages(&raw, segment.offset)
+        } else {
+            self.chunk_messages(&raw, segment.offset)
+        };
+        self.raw = raw;
+        result
+    }
+}
+
+impl SegmentBatches<'_> {
+    /// A run of top-level records (unchunked messages), read through the mcap crate's
+    /// `LinearReader` with the record-length limit; payloads are copied (they are small and
+    /// the run's buffer is reused).
+    fn loose_messages(&mut self, bytes: &[u8], offset: u64) -> Result<Vec<Message>, LogError> {
+        let log = self.log;
         let mut reader = LinearReader::new_with_options(
             LinearReaderOptions::default()
                 .with_skip_start_magic(true)
                 .with_skip_end_magic(true)
-                .with_validate_chunk_crcs(true)
-                .with_prevalidate_chunk_crcs(true)
                 .with_record_length_limit(log.limit),
         );
         let mut fed = false;
         let mut messages = Vec::new();
-        let what = "chunk";
         while let Some(event) = reader.next_event() {
-            match event.map_err(|e| log.mcap_error(segment.offset, what, e))? {
+            match event.map_err(|e| log.mcap_error(offset, "record run", e))? {
                 LinearReadEvent::ReadRequest(_) => {
                     if fed {
                         reader.notify_read(0);
                     } else {
-                        reader.insert(bytes.len()).copy_from_slice(&bytes);
+                        reader.insert(bytes.len()).copy_from_slice(bytes);
                         reader.notify_read(bytes.len());
                         fed = true;
                     }
                 }
-                LinearReadEvent::Record { opcode, data } => match opcode {
-                    op::MESSAGE => {
-                        let record =
-                            log.parse_record(segment.offset, opcode, data, "message record")?;
-                        let mcap::records::Record::Message { header, data } = record else {
-                            continue;
-                        };
-                        let channel = self
-                            .registry
-                            .channels
-                            .get(&header.channel_id)
-                            .cloned()
-                            .ok_or_else(|| LogError::UnknownChannel {
-                                path: log.path.clone(),
-                                channel: u64::from(header.channel_id),
-                                location: format!(
-                                    "the chunk or record run at byte offset {}",
-                                    segment.offset
-                                ),
-                            })?;
-                        if self
-                            .wanted
-                            .as_ref()
-                            .is_some_and(|w| !w.contains(&channel.topic))
-                        {
-                            continue;
-                        }
-                        messages.push(Message {
-                            channel,
-                            log_time_ns: header.log_time,
-                            publish_time_ns: header.publish_time,
-                            data: bytes::Bytes::copy_from_slice(&data),
-                        });
+                LinearReadEvent::Record { opcode, data } => {
+                    if let Some((header, range)) = self.record(opcode, data, offset)? {
+                        let payload = bytes::Bytes::copy_from_slice(&data[range]);
+                        self.push_message(&mut messages, header, payload, offset)?;
                     }
-                    op::SCHEMA | op::CHANNEL => {
-                        match log.parse_record(segment.offset, opcode, data, "record in chunk")? {
-                            mcap::records::Record::Schema { header, data }
-                                if !self.registry.schemas.contains_key(&header.id) =>
-                            {
-                                self.registry.add_schema(
-                                    header.id,
-                                    header.name,
-                                    header.encoding,
-                                    &data,
-                                );
-                            }
-                            mcap::records::Record::Channel(channel)
-                                if !self.registry.channels.contains_key(&channel.id) =>
-                            {
-                                self.registry
-                                    .add_channel(&log.path, segment.offset, channel)?;
-                            }
-                            _ => {}
-                        }
-                    }
-                    _ => {}
-                },
+                }
             }
         }
         Ok(messages)
     }
+
+    /// One chunk record (prefix included): its header parsed with bounds checks, its records
+    /// decompressed once into a buffer that the messages then share (zero-copy payloads), the
+    /// CRC checked before any record is used, and the records walked with every length checked
+    /// against what is left of the chunk.
+    fn chunk_messages(&mut self, record: &[u8], offset: u64) -> Result<Vec<Message>, LogError> {
+        let log = self.log;
+        let fail = |problem: String| log.structure_error(offset, problem);
+        let body = record.get(RECORD_PREFIX as usize..).unwrap_or_default();
+        if record.first() != Some(&op::CHUNK) {
+            return Err(fail("expected a chunk record here".into()));
+        }
+        check_record(op::CHUNK, body).map_err(fail)?;
+        let mut r = FieldReader { body, pos: 0 };
+        r.skip(16, "chunk times").map_err(fail)?;
+        let uncompressed_size = r.u64("chunk uncompressed size").map_err(fail)?;
+        let crc = r.u32("chunk crc").map_err(fail)?;
+        let name_len = r.u32("chunk compression").map_err(fail)? as usize;
+        let name_start = r.pos;
+        r.skip(name_len as u64, "chunk compression").map_err(fail)?;
+        let compression =
+            String::from_utf8_lossy(&body[name_start..name_start + name_len]).into_owned();
+        let data_len = r.u64("chunk data length").map_err(fail)?;
+        let data = usize::try_from(data_len)
+            .ok()
+            .and_then(|n| body.get(r.pos..r.pos.checked_add(n)?))
+            .ok_or_else(|| {
+                fail(format!(
+                    "chunk data of {data_len} bytes runs past the chunk record"
+                ))
+            })?;
+        if uncompressed_size > log.limit as u64 {
+            return Err(fail(format!(
+                "chunk declares {uncompressed_size} uncompressed bytes, over the limit of {}",
+                log.limit
+            )));
+        }
+        let records = self.decompress(&compression, data, uncompressed_size, offset)?;
+        if crc != 0 {
+            let calculated = crc32fast::hash(&records);
+            if calculated != crc {
+                return Err(fail(format!(
+                    "chunk CRC mismatch: the chunk says {crc:#010x}, its data gives {calculated:#010x} (corrupt)"
+                )));
+            }
+        }
+        let mut messages = Vec::new();
+        let mut pos = 0usize;
+        while pos < records.len() {
+            let left = records.len() - pos;
+            if left < RECORD_PREFIX as usize {
+                return Err(fail(format!(
+                    "the last {left} bytes of the chunk's records are too few for a record"
+                )));
+            }
+            let opcode = records[pos];
+            let mut len_bytes = [0u8; 8];
+            len_bytes.copy_from_slice(&records[pos + 1..pos + 9]);
+            let len = u64::from_le_bytes(len_bytes);
+            let room = left - RECORD_PREFIX as usize;
+            let len = match usize::try_from(len) {
+                Ok(len) if len <= room => len,
+                _ => {
+                    return Err(fail(format!(
+                        "record with opcode 0x{opcode:02x} at byte {pos} of the chunk's records claims {len} bytes but only {room} remain"
+                    )))
+                }
+            };
+            let start = pos + RECORD_PREFIX as usize;
+            let data = &records[start..start + len];
+            if let Some((header, range)) = self.record(opcode, data, offset)? {
+                let payload = records.slice(start + range.start..start + range.end);
+                self.push_message(&mut messages, header, payload, offset)?;
+            }
+            pos = start + len;
+        }
+        Ok(messages)
+    }
+
+    /// Decompresses chunk data. The declared size is only trusted up to 64 MiB for the
+    /// allocation; beyond that the buffer grows with the data actually produced, and the result
+    /// must equal the declared size exactly.
+    fn decompress(
+        &mut self,
+        compression: &str,
+        data: &[u8],
+        declared: u64,
+        offset: u64,
+    ) -> Result<bytes::Bytes, LogError> {
+        const PREALLOC_LIMIT: u64 = 64 << 20;
+        let log = self.log;
+        let error = |message: String| LogError::Decompress {
+            path: log.path.clone(),
+            what: format!("{compression} chunk at byte offset {offset}"),
+            message,
+        };
+        let declared_usize =
+            usize::try_from(declared).map_err(|_| error("declared size too large".into()))?;
+        let out = match compression {
+            "" => data.to_vec(),
+            "zstd" if declared <= PREALLOC_LIMIT => {
+                let decompressor = match &mut self.zstd {
+                    Some(d) => d,
+                    None => self
+                        .zstd
+                        .insert(zstd::bulk::Decompressor::new().map_err(|e| error(e.to_string()))?),
+                };
+                let mut out = Vec::with_capacity(declared_usize);
+                decompressor
+                    .decompress_to_buffer(data, &mut out)
+                    .map_err(|e| {
+                        error(format!(
+                            "{e} (corrupt, or larger than the declared {declared} bytes)"
+                        ))
+                    })?;
+                out
+            }
+            "zstd" => read_bounded(
+                zstd::stream::read::Decoder::with_buffer(data).map_err(|e| error(e.to_string()))?,
+                declared,
+            )
+            .map_err(error)?,
+            "lz4" => read_bounded(
+                lz4::Decoder::new(data).map_err(|e| error(e.to_string()))?,
+                declared,
+            )
+            .map_err(error)?,
+            other => {
+                return Err(error(format!(
+                    "compression {other:?} is not supported (zstd, lz4 or none)"
+                )))
+            }
+        };
+        if out.len() != declared_usize {
+            return Err(error(format!(
+                "decompressed to {} bytes, the chunk declares {declared}",
+                out.len()
+            )));
+        }
+        Ok(bytes::Bytes::from(out))
+    }
+
+    /// Handles a record found in a chunk or run: schemas and channels are registered; for a
+    /// message, its header and the payload's range within `data` are returned.
+    fn record(
+        &mut self,
+        opcode: u8,
+        data: &[u8],
+        offset: u64,
+    ) -> Result<Option<(MessageHeader, std::ops::Range<usize>)>, LogError> {
+        let log = self.log;
+        match opcode {
+            op::MESSAGE => {
+                if data.len() < MESSAGE_HEADER_LEN {
+                    return Err(log.structure_error(
+                        offset,
+                        format!(
+                            "message record of {} bytes is shorter than a message header",
+                            data.len()
+                        ),
+                    ));
+                }
+                let u64_at = |at: usize| {
+                    let mut b = [0u8; 8];
+                    b.copy_from_slice(&data[at..at + 8]);
+                    u64::from_le_bytes(b)
+                };
+                let header = MessageHeader {
+                    channel_id: u16::from_le_bytes([data[0], data[1]]),
+                    log_time: u64_at(6),
+                    publish_time: u64_at(14),
+                };
+                Ok(Some((header, MESSAGE_HEADER_LEN..data.len())))
+            }
+            op::SCHEMA | op::CHANNEL => {
+                match log.parse_record(offset, opcode, data, "record in chunk")? {
+                    mcap::records::Record::Schema { header, data }
+                        if !self.registry.schemas.contains_key(&header.id) =>
+                    {
+                        self.registry
+                            .add_schema(header.id, header.name, header.encoding, &data);
+                    }
+                    mcap::records::Record::Channel(channel)
+                        if !self.registry.channels.contains_key(&channel.id) =>
+                    {
+                        self.registry.add_channel(&log.path, offset, channel)?;
+                    }
+                    _ => {}
+                }
+                Ok(None)
+            }
+            _ => Ok(None),
+        }
+    }
+
+    fn push_message(
+        &self,
+        messages: &mut Vec<Message>,
+        header: MessageHeader,
+        data: bytes::Bytes,
+        offset: u64,
+    ) -> Result<(), LogError> {
+        let log = self.log;
+        let channel = self
+            .registry
+            .channels
+            .get(&header.channel_id)
+            .cloned()
+            .ok_or_else(|| LogError::UnknownChannel {
+                path: log.path.clone(),
+                channel: u64::from(header.channel_id),
+                location: format!("the chunk or record run at byte offset {offset}"),
+            })?;
+        if self
+            .wanted
+            .as_ref()
+            .is_some_and(|w| !w.contains(&channel.topic))
+        {
+            return Ok(());
+        }
+        messages.push(Message {
+            channel,
+            log_time_ns: header.log_time,
+            publish_time_ns: header.publish_time,
+            data,
+        });
+        Ok(())
+    }
+}
+
+/// channel id (2) + sequence (4) + log time (8) + publish time (8).
+const MESSAGE_HEADER_LEN: usize = 22;
+
+/// The fields of a message record header we use.
+struct MessageHeader {
+    channel_id: u16,
+    log_time: u64,
+    publish_time: u64,
+}
+
+/// Reads a decompressor to its end, refusing more than `declared` bytes and preallocating at
+/// most 64 MiB on the declared size's word.
+fn read_bounded(reader: impl std::io::Read, declared: u64) -> Result<Vec<u8>, String> {
+    use std::io::Read;
+    let mut out = Vec::with_capacity(usize::try_from(declared.min(64 << 20)).unwrap_or(0));
+    reader
+        .take(declared.saturating_add(1))
+        .read_to_end(&mut out)
+        .map_err(|e| e.to_string())?;
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -1136,10 +1319,6 @@ mod tests {
             }
             other => panic!("expected a structure error at the chunk, got {other:?}"),
         }
-        // A chunk whose records tile its data exactly passes, as does a compressed one.
-        let mut exact = CHUNK_RECORD_OVERRUN[25..84].to_vec();
-        exact[75 - 25] = 0; // the inner record (opcode at byte 74) claims 0 bytes
-        assert!(check_uncompressed_chunk(&exact).is_ok());
     }
 
     #[test]
