@@ -1,0 +1,241 @@
+//! `quovla convert` and `quovla merge` end to end on the bundled fixtures: the dataset is
+//! complete and deterministic (thread count, shards + merge give the same bytes), existing
+//! datasets are never clobbered without `--overwrite`, and bad configs or logs fail with an
+//! error that names the key, file or topic, leaving nothing at the target.
+
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn quovla(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_quovla"))
+        .args(args)
+        .output()
+        .expect("run quovla")
+}
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn s(p: &Path) -> String {
+    p.display().to_string()
+}
+
+fn temp(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("quovla-convert-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Every file under `root` with its bytes, by relative path.
+fn tree(root: &Path) -> BTreeMap<String, Vec<u8>> {
+    fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<String, Vec<u8>>) {
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                walk(root, &path, out);
+            } else {
+                let rel = path.strip_prefix(root).unwrap().display().to_string();
+                out.insert(rel, std::fs::read(&path).unwrap());
+            }
+        }
+    }
+    let mut out = BTreeMap::new();
+    walk(root, root, &mut out);
+    out
+}
+
+fn convert(output: &Path, extra: &[&str]) -> Output {
+    let config = s(&repo().join("fixtures/convert.toml"));
+    let fixtures = s(&repo().join("fixtures"));
+    let out = s(output);
+    let mut args = vec!["convert", "--config", &config, "--output", &out, "--quiet"];
+    args.extend_from_slice(extra);
+    args.push(&fixtures);
+    quovla(&args)
+}
+
+#[test]
+fn converts_all_fixtures_deterministically_and_shards_merge_to_the_same_bytes() {
+    let dir = temp("det");
+    let single = dir.join("single");
+    let o = convert(&single, &[]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(single.join("meta/info.json")).unwrap()).unwrap();
+    assert_eq!(info["codebase_version"], "v3.0");
+    assert_eq!(info["total_episodes"], 20);
+    assert_eq!(info["total_tasks"], 5);
+    assert_eq!(info["fps"], 10);
+    assert_eq!(info["features"]["observation.state"]["names"][6], "gripper");
+    assert_eq!(
+        info["features"]["observation.images.main"]["dtype"],
+        "image"
+    );
+    let report: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(single.join("meta/quovla/sync_report.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(report["episodes"].as_array().unwrap().len(), 20);
+    let stats: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(single.join("meta/stats.json")).unwrap()).unwrap();
+    assert_eq!(stats["action"]["q01"].as_array().unwrap().len(), 7);
+
+    let one_thread = dir.join("one-thread");
+    assert_eq!(
+        convert(&one_thread, &["--jobs", "1"]).status.code(),
+        Some(0)
+    );
+    let want = tree(&single);
+    assert_eq!(tree(&one_thread), want, "thread count changed the output");
+
+    let shards: Vec<PathBuf> = (1..=3).map(|k| dir.join(format!("shard-{k}"))).collect();
+    for (k, shard) in shards.iter().enumerate() {
+        let spec = format!("{}/3", k + 1);
+        let o = convert(shard, &["--shard", &spec]);
+        assert_eq!(
+            o.status.code(),
+            Some(0),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+    let merged = dir.join("merged");
+    let mut args = vec!["merge".to_string()];
+    args.extend(shards.iter().map(|p| s(p)));
+    args.extend(["--output".to_string(), s(&merged), "--quiet".to_string()]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let o = quovla(&args);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let got = tree(&merged);
+    assert_eq!(
+        got.keys().collect::<Vec<_>>(),
+        want.keys().collect::<Vec<_>>()
+    );
+    for (path, bytes) in &want {
+        assert!(
+            got[path] == *bytes,
+            "merged {path} differs from the single conversion"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn an_existing_dataset_is_kept_unless_overwrite() {
+    let dir = temp("overwrite");
+    let target = dir.join("ds");
+    std::fs::create_dir_all(&target).unwrap();
+    std::fs::write(target.join("precious.txt"), b"keep me").unwrap();
+    let o = convert(&target, &[]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("overwrite"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert_eq!(
+        std::fs::read(target.join("precious.txt")).unwrap(),
+        b"keep me"
+    );
+    let o = convert(&target, &["--overwrite"]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(!target.join("precious.txt").exists());
+    assert!(target.join("meta/info.json").is_file());
+    // Nothing but the dataset is left beside it (no temporary folders).
+    let names: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, ["ds"]);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn bad_configs_and_missing_topics_fail_cleanly_leaving_nothing() {
+    let dir = temp("bad");
+    let base = std::fs::read_to_string(repo().join("fixtures/convert.toml")).unwrap();
+    let cases = [
+        (
+            "unknown key",
+            base.replace("fps = 10", "fps = 10\nfrobnicate = true"),
+            "frobnicate",
+        ),
+        (
+            "wrong type",
+            base.replace("fps = 10", "fps = \"ten\""),
+            "fps",
+        ),
+        (
+            "missing topic",
+            base.replace("/arm/command", "/arm/nope"),
+            "/arm/nope",
+        ),
+        (
+            "bad field path",
+            base.replace("joint_targets[0:6]", "joint_tragets[0:6]"),
+            "joint_tragets",
+        ),
+    ];
+    for (what, text, needle) in cases {
+        let config = dir.join("c.toml");
+        std::fs::write(&config, &text).unwrap();
+        let target = dir.join("out");
+        let o = quovla(&[
+            "convert",
+            "--config",
+            &s(&config),
+            "--output",
+            &s(&target),
+            "--quiet",
+            &s(&repo().join("fixtures/ros1/episode_000.bag")),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{what}: {err}");
+        assert!(err.contains(needle), "{what}: {err}");
+        assert!(!err.contains("panicked"), "{what}: {err}");
+        assert!(!target.exists(), "{what}: something was left at the target");
+        let leftovers: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(leftovers.len(), 1, "{what}: {leftovers:?}");
+    }
+    // A damaged log names the file.
+    let bytes = std::fs::read(repo().join("fixtures/mcap/episode_000.mcap")).unwrap();
+    let cut = dir.join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let target = dir.join("out");
+    let o = quovla(&[
+        "convert",
+        "--config",
+        &s(&repo().join("fixtures/convert.toml")),
+        "--output",
+        &s(&target),
+        "--quiet",
+        &s(&cut),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("cut.mcap"));
+    assert!(!target.exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
