@@ -4,19 +4,36 @@ VENV ?= .venv
 PYTHON := $(VENV)/bin/python
 FIXTURES := fixtures
 
-.PHONY: all build test rust-test peer-test lint fmt demo inspect-fixtures venv fixtures bench fuzz-check
+.PHONY: all build test rust-test peer-test lint fmt demo convert validate chunk venv fixtures bench
+OUT ?= out
+QUOVLA := $${CARGO_TARGET_DIR:-target}/release/quovla
 
 all: build
 
 build:
 	$(CARGO) build --release -p quovla
 
-## The main job on the bundled fixtures (grows into convert → validate → train).
+## The main job on the bundled fixtures: inspect one log of each format, convert all of them
+## to a LeRobot v3.0 dataset, validate it, build the 50-step chunk dataset and validate that.
 demo: build
-	@for f in $$(ls -d $(FIXTURES)/mcap/*.mcap $(FIXTURES)/ros1/*.bag $(FIXTURES)/ros2/*/ 2>/dev/null | head -3); do \
-		echo "== quovla inspect $$f"; target/release/quovla inspect $$f || exit 1; \
-		echo "== quovla cat $$f --topic /task --json"; target/release/quovla cat $$f --topic /task --json | head -2 || exit 1; \
+	@for f in $(FIXTURES)/mcap/episode_000.mcap $(FIXTURES)/ros1/episode_000.bag $(FIXTURES)/ros2/episode_000; do \
+		echo "== quovla inspect $$f"; $(QUOVLA) inspect $$f || exit 1; \
 	done
+	@echo "== quovla cat $(FIXTURES)/ros1/episode_001.bag --topic /task --json"
+	@$(QUOVLA) cat $(FIXTURES)/ros1/episode_001.bag --topic /task --json
+	$(MAKE) --no-print-directory convert validate chunk
+
+## Logs → frame dataset ($(OUT)/fixtures-dataset) with the committed config.
+convert: build
+	$(QUOVLA) convert --config $(FIXTURES)/convert.toml --output $(OUT)/fixtures-dataset --overwrite $(FIXTURES)
+
+validate: build
+	$(QUOVLA) validate $(OUT)/fixtures-dataset --deep
+
+## Frame dataset → 50-step chunk dataset ($(OUT)/fixtures-chunks), then validated against it.
+chunk: build
+	$(QUOVLA) chunk $(OUT)/fixtures-dataset --output $(OUT)/fixtures-chunks --overwrite
+	$(QUOVLA) validate $(OUT)/fixtures-chunks --deep
 
 ## Everything CI checks: formatting, lints, Rust tests, and the peer tests against Python readers/writers.
 test: lint rust-test peer-test
