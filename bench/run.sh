@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
-# `make bench`: ingest throughput of quovla against Python rosbags / mcap on the same files.
+# `make bench`: ingest throughput of quovla against Python rosbags / mcap on the same files, then
+# `quovla convert` against a Python conversion script and the codec floor (bench/bench_convert.py).
 #
-#   bash bench/run.sh                 # everything (≈ 12 min the first time, ≈ 6 min with the logs cached)
+#   bash bench/run.sh                 # everything (≈ 12 min the first time, ≈ 6 min with the logs cached,
+#                                     #  + ≈ 8 min for convert, + 4 min to generate its log the first time)
 #   JOINT_S=300 IMAGES_S=10 bash bench/run.sh   # shorter logs
+#   SKIP_INGEST=1 bash bench/run.sh   # convert only;  SKIP_CONVERT=1: ingest only
 #
 # Environment: JOINT_S (log seconds of joint1k, default 1500), IMAGES_S (images, default 30),
 # REPEAT (runs of each quovla measurement, median reported; default 3), MIN_SECONDS (each
@@ -10,10 +13,15 @@
 # reader stops after this many messages and reports the rate of that prefix, whose checksum is
 # compared with quovla's over the same prefix; default 500000, 0 = whole file), PY_MAX_SECONDS
 # (the same by time; default 0 = off), SKIP_CAT=1 (no `quovla cat --json` lines), VENV.
+# Convert: CONVERT_S (seconds of the `--large jpeg` log, default 600), CONVERT_JOBS (quovla
+# --jobs and the floor's threads, default 2), CONVERT_REPEAT (runs of quovla convert, median;
+# default 1), PY_WORKERS (also run the Python script with a multiprocessing pool of this many
+# processes; default 2, 0 = no), SKIP_JOBS1=1 (no `quovla convert --jobs 1` line).
 #
 # Logs come from tools/gen_fixtures.py --large and are cached in bench/out/<kind>-<S>s/ (about
-# 1.6 GB for joint1k at 1500 s, 0.65 GB for images at 30 s); the table goes to stdout and
-# bench/out/results.json. See bench/README.md for what each line measures.
+# 1.6 GB for joint1k at 1500 s, 0.65 GB for images at 30 s, 0.56 GB for jpeg at 600 s); the tables
+# go to stdout, bench/out/results.json (ingest) and bench/out/results-convert.json (convert).
+# See bench/README.md for what each line measures.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -25,6 +33,12 @@ REPEAT=${REPEAT:-3}
 PY_MAX_SECONDS=${PY_MAX_SECONDS:-0}
 PY_MAX_MESSAGES=${PY_MAX_MESSAGES:-500000}
 MIN_SECONDS=${MIN_SECONDS:-1}
+SKIP_INGEST=${SKIP_INGEST:-0}
+SKIP_CONVERT=${SKIP_CONVERT:-0}
+CONVERT_S=${CONVERT_S:-600}
+CONVERT_JOBS=${CONVERT_JOBS:-2}
+CONVERT_REPEAT=${CONVERT_REPEAT:-1}
+PY_WORKERS=${PY_WORKERS:-2}
 OUT=bench/out
 CARGO=${CARGO:-cargo}
 TARGET=${CARGO_TARGET_DIR:-target}
@@ -60,27 +74,52 @@ gen() {
     mv "$dir.tmp" "$dir"
   fi
 }
-gen joint1k "$JOINT_S" mcap,ros1,ros2-sqlite3,ros2-mcap
-gen images "$IMAGES_S" mcap
+if [ "$SKIP_INGEST" != 1 ]; then
+  gen joint1k "$JOINT_S" mcap,ros1,ros2-sqlite3,ros2-mcap
+  gen images "$IMAGES_S" mcap
+fi
+[ "$SKIP_CONVERT" != 1 ] && gen jpeg "$CONVERT_S" mcap
 
-log "building release (quovla CLI, bench binary)"
+log "building release (quovla CLI)"
 "$CARGO" build --release -p quovla >&2
-BENCH_BIN=$("$CARGO" bench -p quovla-logs --bench read --no-run --message-format=json 2>/dev/null |
-  "$PY" -c 'import json,sys
+
+if [ "$SKIP_INGEST" != 1 ]; then
+  log "building the ingest bench binary"
+  BENCH_BIN=$("$CARGO" bench -p quovla-logs --bench read --no-run --message-format=json 2>/dev/null |
+    "$PY" -c 'import json,sys
 exe=[m["executable"] for m in map(json.loads,sys.stdin) if m.get("reason")=="compiler-artifact" and m.get("executable") and m["target"]["name"]=="read"]
 print(exe[-1])')
-[ -x "$BENCH_BIN" ] || { echo "bench binary not found" >&2; exit 1; }
+  [ -x "$BENCH_BIN" ] || { echo "bench binary not found" >&2; exit 1; }
 
-J="$OUT/joint1k-${JOINT_S}s"
-I="$OUT/images-${IMAGES_S}s"
-args=(--bench-bin "$BENCH_BIN" --quovla "$TARGET/release/quovla" --repeat "$REPEAT"
-      --min-seconds "$MIN_SECONDS" --py-max-seconds "$PY_MAX_SECONDS" --py-max-messages "$PY_MAX_MESSAGES"
-      --out "$OUT/results.json"
-      --log "joint1k:mcap:$J/joint1k.mcap"
-      --log "joint1k:ros1:$J/joint1k.bag"
-      --log "joint1k:ros2-sqlite3:$J/joint1k_ros2"
-      --log "joint1k:ros2-mcap:$J/joint1k_ros2mcap"
-      --log "images:mcap:$I/images.mcap:bare-zstd")
-[ "${SKIP_CAT:-0}" = 1 ] && args+=(--skip-cat)
-log "running (each tool on each file; progress below, table at the end)"
-"$PY" bench/bench.py "${args[@]}"
+  J="$OUT/joint1k-${JOINT_S}s"
+  I="$OUT/images-${IMAGES_S}s"
+  args=(--bench-bin "$BENCH_BIN" --quovla "$TARGET/release/quovla" --repeat "$REPEAT"
+        --min-seconds "$MIN_SECONDS" --py-max-seconds "$PY_MAX_SECONDS" --py-max-messages "$PY_MAX_MESSAGES"
+        --out "$OUT/results.json"
+        --log "joint1k:mcap:$J/joint1k.mcap"
+        --log "joint1k:ros1:$J/joint1k.bag"
+        --log "joint1k:ros2-sqlite3:$J/joint1k_ros2"
+        --log "joint1k:ros2-mcap:$J/joint1k_ros2mcap"
+        --log "images:mcap:$I/images.mcap:bare-zstd")
+  [ "${SKIP_CAT:-0}" = 1 ] && args+=(--skip-cat)
+  log "running ingest (each tool on each file; progress below, table at the end)"
+  "$PY" bench/bench.py "${args[@]}"
+fi
+
+if [ "$SKIP_CONVERT" != 1 ]; then
+  # The codec floor comes from crates/episodes/examples/timing.rs (quovla_episodes::image::codec_floor).
+  cargs=(--quovla "$TARGET/release/quovla" --config bench/convert_jpeg.toml
+         --log "$OUT/jpeg-${CONVERT_S}s/jpeg.mcap" --seconds "$CONVERT_S" --jobs "$CONVERT_JOBS"
+         --repeat "$CONVERT_REPEAT" --py-workers "$PY_WORKERS" --work "$OUT/convert"
+         --out "$OUT/results-convert.json")
+  if [ -f crates/episodes/examples/timing.rs ]; then
+    log "building the timing example (codec floor)"
+    "$CARGO" build --release -p quovla-episodes --example timing >&2
+    cargs+=(--timing-bin "$TARGET/release/examples/timing")
+  else
+    log "crates/episodes/examples/timing.rs is missing: no codec floor line"
+  fi
+  [ "${SKIP_JOBS1:-0}" = 1 ] && cargs+=(--no-jobs1)
+  log "running convert (quovla, the codec floor, Python; table at the end)"
+  "$PY" bench/bench_convert.py "${cargs[@]}"
+fi

@@ -371,6 +371,33 @@ pub fn run_convert(args: &ConvertArgs) -> anyhow::Result<ExitCode> {
     write_report(writer.temp_dir(), &reports)?;
     let summary = writer.finish()?;
     bar.finish_and_clear();
+    // openpi's norm_stats.json beside LeRobot's stats.json (replaced atomically on its own).
+    quovla_dataset::restats(&summary.root).context("writing meta/norm_stats.json")?;
+    if let Some(chunk) = &config.spec().chunk {
+        let target = chunk_target(&args.output, chunk.output.as_deref());
+        let chunks = quovla_dataset::build_chunks(
+            &summary.root,
+            &target,
+            &quovla_dataset::ChunkOptions {
+                horizon: chunk.horizon,
+                max_dim: chunk.max_dim,
+                overwrite: args.overwrite,
+                val_fraction: chunk.val_fraction,
+                seed: chunk.seed,
+                ..Default::default()
+            },
+        )
+        .with_context(|| format!("building the chunk dataset {}", target.display()))?;
+        if !args.quiet {
+            eprintln!(
+                "chunk dataset {}: {} rows ({} train / {} validation episodes)",
+                chunks.root.display(),
+                chunks.rows,
+                chunks.train_episodes.len(),
+                chunks.validation_episodes.len()
+            );
+        }
+    }
     if !args.quiet {
         let seconds = started.elapsed().as_secs_f64();
         eprintln!(
@@ -389,6 +416,23 @@ pub fn run_convert(args: &ConvertArgs) -> anyhow::Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The chunk dataset's folder: the config's `output` (relative to the frame dataset's parent),
+/// else `<output>-chunks` beside the frame dataset.
+fn chunk_target(output: &Path, configured: Option<&Path>) -> PathBuf {
+    let parent = output.parent().unwrap_or(Path::new("."));
+    match configured {
+        Some(path) if path.is_absolute() => path.to_path_buf(),
+        Some(path) => parent.join(path),
+        None => {
+            let name = output
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "dataset".into());
+            parent.join(format!("{name}-chunks"))
+        }
+    }
 }
 
 fn write_report(root: &Path, reports: &SyncReportFile) -> anyhow::Result<()> {
@@ -542,6 +586,7 @@ pub fn run_merge(args: &MergeArgs) -> anyhow::Result<ExitCode> {
     }
     write_report(writer.temp_dir(), &reports)?;
     let summary = writer.finish()?;
+    quovla_dataset::restats(&summary.root).context("writing meta/norm_stats.json")?;
     if !args.quiet {
         eprintln!(
             "merged {} shards into {}: {} episodes, {} frames, {} tasks; {:.1} s",

@@ -10,9 +10,12 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod cat;
+mod chunk_cmd;
 mod convert;
 mod inspect;
+mod stats_cmd;
 mod timefmt;
+mod validate_cmd;
 
 #[derive(Parser)]
 #[command(
@@ -55,6 +58,12 @@ enum Command {
     /// Join shard datasets (`convert --shard K/N`) into one, byte-identical to a single
     /// conversion of all inputs.
     Merge(convert::MergeArgs),
+    /// Recompute meta/stats.json exactly and write openpi meta/norm_stats.json.
+    Stats(stats_cmd::Args),
+    /// Frame dataset to a training-ready chunk dataset (normalized, padded action windows).
+    Chunk(chunk_cmd::Args),
+    /// Check a frame or chunk dataset; exit 1 on any error.
+    Validate(validate_cmd::Args),
 }
 
 fn main() -> ExitCode {
@@ -69,6 +78,9 @@ fn main() -> ExitCode {
         } => cat::run(&path, &topics, json, &msg_path),
         Command::Convert(args) => convert::run_convert(&args),
         Command::Merge(args) => convert::run_merge(&args),
+        Command::Stats(args) => stats_cmd::run(&args),
+        Command::Chunk(args) => chunk_cmd::run(&args),
+        Command::Validate(args) => validate_cmd::run(&args),
     };
     match result {
         Ok(code) => code,

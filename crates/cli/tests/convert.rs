@@ -90,6 +90,14 @@ fn converts_all_fixtures_deterministically_and_shards_merge_to_the_same_bytes() 
         serde_json::from_slice(&std::fs::read(single.join("meta/stats.json")).unwrap()).unwrap();
     assert_eq!(stats["action"]["q01"].as_array().unwrap().len(), 7);
 
+    // CI gates on this: the fixtures' output validates clean, deeply.
+    let o = quovla(&["validate", &s(&single), "--deep", "--json"]);
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(o.status.code(), Some(0), "{report}");
+    assert_eq!(report["errors"], 0, "{report}");
+    assert_eq!(report["warnings"], 0, "{report}");
+    assert!(single.join("meta/norm_stats.json").is_file());
+
     let one_thread = dir.join("one-thread");
     assert_eq!(
         convert(&one_thread, &["--jobs", "1"]).status.code(),
@@ -237,5 +245,130 @@ fn bad_configs_and_missing_topics_fail_cleanly_leaving_nothing() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("cut.mcap"));
     assert!(!target.exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_chunk_section_builds_the_chunk_dataset_too() {
+    let dir = temp("chunk");
+    let base = std::fs::read_to_string(repo().join("fixtures/convert.toml")).unwrap();
+    let config = dir.join("c.toml");
+    std::fs::write(
+        &config,
+        format!("{base}\n[chunk]\nhorizon = 10\nmax_dim = 8\n"),
+    )
+    .unwrap();
+    let target = dir.join("ds");
+    let o = quovla(&[
+        "convert",
+        "--config",
+        &s(&config),
+        "--output",
+        &s(&target),
+        "--quiet",
+        &s(&repo().join("fixtures/mcap")),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let chunks = dir.join("ds-chunks");
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(chunks.join("meta/chunk_info.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["horizon"], 10);
+    assert_eq!(info["max_dim"], 8);
+    let o = quovla(&["validate", &s(&chunks), "--deep"]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn validate_chunk_and_stats_exit_codes() {
+    let dir = temp("codes");
+    let ds = dir.join("ds");
+    assert_eq!(
+        quovla(&[
+            "convert",
+            "--config",
+            &s(&repo().join("fixtures/convert.toml")),
+            "--output",
+            &s(&ds),
+            "--quiet",
+            &s(&repo().join("fixtures/ros1")),
+        ])
+        .status
+        .code(),
+        Some(0)
+    );
+    // Usage errors: 2.
+    assert_eq!(quovla(&["validate"]).status.code(), Some(2));
+    assert_eq!(
+        quovla(&[
+            "chunk",
+            &s(&ds),
+            "--output",
+            &s(&dir.join("c")),
+            "--horizon",
+            "0"
+        ])
+        .status
+        .code(),
+        Some(2)
+    );
+    // Not a dataset: 1.
+    assert_eq!(quovla(&["validate", &s(&dir)]).status.code(), Some(1));
+    // Action dim 7 does not fit max_dim 4: a clear error, nothing written.
+    let o = quovla(&[
+        "chunk",
+        &s(&ds),
+        "--output",
+        &s(&dir.join("c")),
+        "--max-dim",
+        "4",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("max-dim"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(!dir.join("c").exists());
+    // stats rewrites nothing on our exact stats, and writes norm_stats.json.
+    let before = std::fs::read(ds.join("meta/stats.json")).unwrap();
+    assert_eq!(quovla(&["stats", &s(&ds)]).status.code(), Some(0));
+    assert_eq!(std::fs::read(ds.join("meta/stats.json")).unwrap(), before);
+    let norm: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ds.join("meta/norm_stats.json")).unwrap()).unwrap();
+    assert_eq!(
+        norm["norm_stats"]["actions"]["q99"]
+            .as_array()
+            .unwrap()
+            .len(),
+        7
+    );
+    // Tampered stats: validate finds it and exits 1.
+    let mut stats: serde_json::Value = serde_json::from_slice(&before).unwrap();
+    stats["action"]["q99"][0] = serde_json::json!(123.0);
+    std::fs::write(
+        ds.join("meta/stats.json"),
+        serde_json::to_vec(&stats).unwrap(),
+    )
+    .unwrap();
+    let o = quovla(&["validate", &s(&ds), "--json"]);
+    assert_eq!(o.status.code(), Some(1));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(report["findings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|f| f["severity"] == "error" && f["feature"] == "action"));
     std::fs::remove_dir_all(&dir).unwrap();
 }

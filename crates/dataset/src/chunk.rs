@@ -444,7 +444,10 @@ pub fn split_episodes(episodes: &[u64], val_fraction: f64, seed: u64) -> (Vec<u6
         k = 0;
     }
     k = k.min(n.saturating_sub(1));
-    let mut ranked: Vec<(u64, u64)> = episodes.iter().map(|&e| (split_score(seed, e), e)).collect();
+    let mut ranked: Vec<(u64, u64)> = episodes
+        .iter()
+        .map(|&e| (split_score(seed, e), e))
+        .collect();
     ranked.sort_unstable();
     let val: BTreeSet<u64> = ranked.iter().take(k).map(|&(_, e)| e).collect();
     let (v, t): (Vec<u64>, Vec<u64>) = episodes.iter().partition(|e| val.contains(e));
@@ -521,7 +524,10 @@ fn hf_metadata(horizon: usize, max_dim: usize, cameras: &[String]) -> String {
         "\"{ACTIONS_COLUMN}\": {}",
         list(list(value("float32"), max_dim), horizon)
     ));
-    parts.push(format!("\"{PAD_COLUMN}\": {}", list(value("bool"), horizon)));
+    parts.push(format!(
+        "\"{PAD_COLUMN}\": {}",
+        list(value("bool"), horizon)
+    ));
     for c in cameras {
         parts.push(format!(
             "{}: {{\"_type\": \"Image\"}}",
@@ -729,8 +735,7 @@ impl SplitWriter {
     ) -> Result<&mut ArrowWriter<BufWriter<File>>> {
         if let Some((w, _, done)) = &self.current {
             let written = w.bytes_written() as f64;
-            if *done > 0 && written + written / *done as f64 * rows as f64 >= limit_mb * 1048576.0
-            {
+            if *done > 0 && written + written / *done as f64 * rows as f64 >= limit_mb * 1048576.0 {
                 self.close()?;
             }
         }
@@ -783,7 +788,10 @@ impl SplitWriter {
 }
 
 /// A float vector feature of the frame dataset: its dimension and names.
-fn vector_feature(ds: &Dataset, key: &str) -> std::result::Result<(usize, Vec<String>), ChunkError> {
+fn vector_feature(
+    ds: &Dataset,
+    key: &str,
+) -> std::result::Result<(usize, Vec<String>), ChunkError> {
     let f = ds
         .info()
         .features
@@ -832,8 +840,12 @@ fn norm_stats(
                 let (Some(q01), Some(q99)) = (s.q01, s.q99) else {
                     return Err(bad("no q01/q99".into()));
                 };
-                for (name, v) in [("mean", &s.mean), ("std", &s.std), ("q01", &q01), ("q99", &q99)]
-                {
+                for (name, v) in [
+                    ("mean", &s.mean),
+                    ("std", &s.std),
+                    ("q01", &q01),
+                    ("q99", &q99),
+                ] {
                     if v.len() != dim {
                         return Err(bad(format!(
                             "{name} has {} values, the feature {dim} dimensions",
@@ -949,7 +961,10 @@ fn check_finite(ep: &EpisodeData, key: &str) -> std::result::Result<(), ChunkErr
     Ok(())
 }
 
-fn fsl(values: Vec<f32>, dim: usize) -> std::result::Result<FixedSizeListArray, arrow_schema::ArrowError> {
+fn fsl(
+    values: Vec<f32>,
+    dim: usize,
+) -> std::result::Result<FixedSizeListArray, arrow_schema::ArrowError> {
     FixedSizeListArray::try_new(
         Arc::new(Field::new("item", DataType::Float32, false)),
         dim as i32,
@@ -987,6 +1002,10 @@ pub fn build_chunks(
         return Err(ChunkError::Options(
             "data_files_size_in_mb must be positive".into(),
         ));
+    }
+    // Refuse an existing target before any work (checked again when the folder is made).
+    if target.symlink_metadata().is_ok() && !o.overwrite {
+        return Err(Error::TargetExists(target.to_path_buf()).into());
     }
     let ds = Dataset::open(source)?;
     let (state_dim, state_names) = vector_feature(&ds, STATE_KEY)?;
@@ -1033,7 +1052,10 @@ pub fn build_chunks(
     write_file(&layout::join(&root, CHUNK_NORM_STATS_PATH), &norm_bytes)?;
     let schema = chunk_schema(o.horizon, o.max_dim, &camera_keys);
     let props = chunk_properties(&camera_keys)?;
-    let mut writers = [SplitWriter::new(Split::Train), SplitWriter::new(Split::Validation)];
+    let mut writers = [
+        SplitWriter::new(Split::Train),
+        SplitWriter::new(Split::Validation),
+    ];
     let mut order: [Vec<u64>; 2] = [Vec::new(), Vec::new()];
     let tasks = ds.tasks();
     let batch_rows = (BATCH_ACTION_BYTES / (o.horizon * o.max_dim * 4)).max(1);
@@ -1050,7 +1072,8 @@ pub fn build_chunks(
         let missing = |k: &str| Error::format(&data_path, format!("episode {e}: no {k} column"));
         let state = ep.state().ok_or_else(|| missing(STATE_KEY))?;
         let action = ep.action().ok_or_else(|| missing(ACTION_KEY))?;
-        let bad_dim = |k: &str, m: String| Error::format(&data_path, format!("episode {e}: {k}: {m}"));
+        let bad_dim =
+            |k: &str, m: String| Error::format(&data_path, format!("episode {e}: {k}: {m}"));
         let state_rows = normalize_rows(&state_norm, &state.values, o.max_dim)
             .map_err(|m| bad_dim(STATE_KEY, m))?;
         let action_rows = normalize_rows(&action_norm, &action.values, o.max_dim)
@@ -1130,7 +1153,11 @@ pub fn build_chunks(
                     .clone()
                     .zip(frames)
                     .map(|(t, b)| {
-                        let ext = if b.starts_with(&[0xFF, 0xD8]) { "jpg" } else { "png" };
+                        let ext = if b.starts_with(&[0xFF, 0xD8]) {
+                            "jpg"
+                        } else {
+                            "png"
+                        };
                         format!("frame-{t:06}.{ext}")
                     })
                     .collect();
@@ -1141,7 +1168,9 @@ pub fn build_chunks(
                 let st = StructArray::try_new(
                     fields,
                     vec![
-                        Arc::new(BinaryArray::from_iter_values(frames.iter().map(|b| b.as_ref()))),
+                        Arc::new(BinaryArray::from_iter_values(
+                            frames.iter().map(|b| b.as_ref()),
+                        )),
                         Arc::new(StringArray::from(paths)),
                     ],
                     None,
@@ -1267,12 +1296,7 @@ pub fn parquet_column_bytes(path: &Path) -> Result<BTreeMap<String, u64>> {
         let mut out = BTreeMap::new();
         for rg in r.metadata().row_groups() {
             for c in rg.columns() {
-                let top = c
-                    .column_path()
-                    .parts()
-                    .first()
-                    .cloned()
-                    .unwrap_or_default();
+                let top = c.column_path().parts().first().cloned().unwrap_or_default();
                 *out.entry(top).or_insert(0u64) += c.compressed_size().max(0) as u64;
             }
         }
@@ -1387,7 +1411,11 @@ pub struct ChunkRowReader {
     horizon: usize,
     max_dim: usize,
     cameras: Vec<String>,
-    current: Option<(PathBuf, parquet::arrow::arrow_reader::ParquetRecordBatchReader, u64)>,
+    current: Option<(
+        PathBuf,
+        parquet::arrow::arrow_reader::ParquetRecordBatchReader,
+        u64,
+    )>,
     failed: bool,
 }
 
@@ -1445,7 +1473,9 @@ fn fixed_bools(path: &Path, name: &str, a: &dyn Array, n: usize) -> Result<Vec<b
             }
             Ok(b.values().iter().collect())
         }
-        t => Err(bad(format!("is {t}, expected a fixed-size list of {n} bools"))),
+        t => Err(bad(format!(
+            "is {t}, expected a fixed-size list of {n} bools"
+        ))),
     }
 }
 
@@ -1481,12 +1511,16 @@ impl ChunkRowReader {
 
     fn convert(&self, path: &Path, first_row: u64, b: &RecordBatch) -> Result<ChunkRows> {
         let col = |name: &str| reader::column(path, b, name);
-        let int = |name: &str| -> Result<Vec<i64>> { reader::ints(path, name, col(name)?.as_ref()) };
+        let int =
+            |name: &str| -> Result<Vec<i64>> { reader::ints(path, name, col(name)?.as_ref()) };
         let (sd, state) = reader::vectors(path, STATE_COLUMN, col(STATE_COLUMN)?.as_ref())?;
         if sd != self.max_dim && b.num_rows() > 0 {
             return Err(Error::format(
                 path,
-                format!("column \"state\" has {sd} values per row, max_dim is {}", self.max_dim),
+                format!(
+                    "column \"state\" has {sd} values per row, max_dim is {}",
+                    self.max_dim
+                ),
             ));
         }
         let mut images = Vec::new();

@@ -54,6 +54,7 @@ mod schema;
 mod sha256;
 mod spec;
 pub mod stats;
+pub mod validate;
 mod writer;
 
 pub use chunk::{
@@ -65,10 +66,11 @@ pub use layout::{FeatureInfo, Features, Info};
 pub use reader::{
     Dataset, EpisodeData, EpisodeMeta, EpisodeReader, ImageData, ReadOptions, VectorData,
 };
+pub use restats::{compute_stats, restats, DatasetStats, RestatsSummary, NORM_STATS_PATH};
+pub use sha256::sha256_hex;
 pub use spec::{
     CameraFeature, DatasetSpec, Episode, ImageFormat, VectorFeature, WriteOptions, ACTION_KEY,
     IMAGE_KEY_PREFIX, STATE_KEY,
 };
-pub use restats::{compute_stats, restats, DatasetStats, RestatsSummary, NORM_STATS_PATH};
-pub use sha256::sha256_hex;
+pub use validate::{validate, DatasetKind, Finding, Report, Severity, ValidateOptions};
 pub use writer::{DatasetSummary, DatasetWriter, EpisodeIndex};

@@ -310,7 +310,10 @@ pub(crate) fn open_parquet(
     })
 }
 
-pub(crate) fn next_batch(path: &Path, reader: &mut ParquetRecordBatchReader) -> Result<Option<RecordBatch>> {
+pub(crate) fn next_batch(
+    path: &Path,
+    reader: &mut ParquetRecordBatchReader,
+) -> Result<Option<RecordBatch>> {
     guarded(path, || match reader.next() {
         None => Ok(None),
         Some(Ok(b)) => Ok(Some(b)),
@@ -318,7 +321,10 @@ pub(crate) fn next_batch(path: &Path, reader: &mut ParquetRecordBatchReader) -> 
     })
 }
 
-pub(crate) fn read_all(path: &Path, keep: Option<&dyn Fn(&str) -> bool>) -> Result<Vec<RecordBatch>> {
+pub(crate) fn read_all(
+    path: &Path,
+    keep: Option<&dyn Fn(&str) -> bool>,
+) -> Result<Vec<RecordBatch>> {
     let mut r = open_parquet(path, keep)?;
     let mut out = Vec::new();
     while let Some(b) = next_batch(path, &mut r)? {

@@ -59,7 +59,10 @@ enum Acc {
         /// The first error (non-finite values, a shape mismatch): no stats for this feature.
         failed: Option<String>,
     },
-    Int(IntStats),
+    Int {
+        stats: IntStats,
+        failed: Option<String>,
+    },
     Image {
         stats: ImageStats,
         failed: Option<String>,
@@ -112,7 +115,10 @@ impl StatsAccumulator {
                     pass2: None,
                     failed: None,
                 },
-                StatsKind::Int => Acc::Int(IntStats::default()),
+                StatsKind::Int => Acc::Int {
+                    stats: IntStats::default(),
+                    failed: None,
+                },
                 StatsKind::Image => Acc::Image {
                     stats: ImageStats::default(),
                     failed: None,
@@ -135,8 +141,10 @@ impl StatsAccumulator {
         self.keys.iter().position(|k| k == key)
     }
 
-    /// Pass 1: `rows × dim` values of float feature `i`, row-major.
-    pub fn add_floats(&mut self, i: usize, values: &[f32]) {
+    /// Pass 1: `rows × dim` values of float feature `i`, row-major. A refused batch (NaN,
+    /// ±inf, a ragged length) disables the feature's stats and is returned, so a caller
+    /// that knows where the rows come from can say where the bad value is.
+    pub fn add_floats(&mut self, i: usize, values: &[f32]) -> Result<(), quovla_stats::StatsError> {
         if let Some(Acc::Float {
             pass1,
             failed: failed @ None,
@@ -144,16 +152,33 @@ impl StatsAccumulator {
         }) = self.accs.get_mut(i)
         {
             if let Err(e) = pass1.update(values) {
-                *failed = Some(e.to_string());
+                *failed = Some(match &e {
+                    quovla_stats::StatsError::NonFinite { .. } => {
+                        "it holds NaN or ±inf values".to_string()
+                    }
+                    other => other.to_string(),
+                });
+                return Err(e);
             }
         }
+        Ok(())
     }
 
     /// Pass 1: the values of integer feature `i` (compressed into runs: an index column of
     /// one episode is one run).
     pub fn add_ints(&mut self, i: usize, values: &[i64]) {
-        if let Some(Acc::Int(s)) = self.accs.get_mut(i) {
-            add_int_values(s, values);
+        if let Some(Acc::Int {
+            stats,
+            failed: failed @ None,
+        }) = self.accs.get_mut(i)
+        {
+            // The closed-form sums of `IntStats` are exact in i128 only for values of
+            // moderate size; an id beyond ±2^31 is damage, not data.
+            if let Some(v) = values.iter().find(|v| v.unsigned_abs() > INT_LIMIT) {
+                *failed = Some(format!("value {v} is beyond ±2^31"));
+                return;
+            }
+            add_int_values(stats, values);
         }
     }
 
@@ -187,7 +212,10 @@ impl StatsAccumulator {
 
     /// Marks feature `i` as not summarizable (e.g. a sampled frame was unreadable).
     pub fn fail(&mut self, i: usize, reason: String) {
-        if let Some(Acc::Float { failed, .. } | Acc::Image { failed, .. }) = self.accs.get_mut(i) {
+        if let Some(
+            Acc::Float { failed, .. } | Acc::Image { failed, .. } | Acc::Int { failed, .. },
+        ) = self.accs.get_mut(i)
+        {
             failed.get_or_insert(reason);
         }
     }
@@ -265,6 +293,9 @@ impl StatsAccumulator {
                 }
                 | Acc::Image {
                     failed: Some(why), ..
+                }
+                | Acc::Int {
+                    failed: Some(why), ..
                 } => out.failed.push((key, why)),
                 Acc::Float {
                     pass2: Some(p2), ..
@@ -277,7 +308,7 @@ impl StatsAccumulator {
                         out.failed.push((key, "pass 2 was not run".into()));
                     }
                 }
-                Acc::Int(s) => {
+                Acc::Int { stats: s, .. } => {
                     if let Some(f) = s.finish() {
                         out.features.push((key, false, f));
                     }
@@ -292,6 +323,9 @@ impl StatsAccumulator {
         out
     }
 }
+
+/// Largest integer magnitude summarized (see [`StatsAccumulator::add_ints`]).
+const INT_LIMIT: u64 = 1 << 31;
 
 /// Adds integer values as runs: constant stretches become `(v, 1, count)`, stretches
 /// counting up by one become `(start, len, 1)`.
@@ -418,7 +452,18 @@ pub fn compute_stats_of(
                             }
                         }
                     };
-                    acc.add_floats(i, values);
+                    if let Err(e) = acc.add_floats(i, values) {
+                        let message = match e {
+                            quovla_stats::StatsError::NonFinite { dim, row, value } => {
+                                format!("{key} frame {row} dimension {dim} is {value}")
+                            }
+                            other => format!("{key}: {other}"),
+                        };
+                        return Err(Error::Episode {
+                            episode: ep.episode_index,
+                            message,
+                        });
+                    }
                 }
                 StatsKind::Int => {
                     let values: Vec<i64> = match key.as_str() {
@@ -435,12 +480,13 @@ pub fn compute_stats_of(
                 StatsKind::Image => {
                     let Some(cam) = ep.images(key) else { continue };
                     for f in stats::sample_indices(cam.frames.len()) {
-                        acc.add_image(i, &cam.frames[f]).map_err(|message| Error::Image {
-                            episode: ep.episode_index,
-                            camera: key.clone(),
-                            frame: f,
-                            message,
-                        })?;
+                        acc.add_image(i, &cam.frames[f])
+                            .map_err(|message| Error::Image {
+                                episode: ep.episode_index,
+                                camera: key.clone(),
+                                frame: f,
+                                message,
+                            })?;
                     }
                 }
             }
@@ -585,8 +631,13 @@ mod tests {
             b.add_run(v, 1, 1);
         }
         assert_eq!(a.finish(), b.finish());
-        let mut c = IntStats::default();
-        add_int_values(&mut c, &[i64::MAX, i64::MAX - 1]);
-        assert_eq!(c.finish().map(|s| s.count), Some(2));
+        // Damaged ids far out of range disable the feature's stats instead of overflowing.
+        let mut acc =
+            StatsAccumulator::new(&[("index".to_string(), StatsKind::Int, 1)]).expect("acc");
+        acc.add_ints(0, &[0, 1, i64::MAX]);
+        acc.add_ints(0, &[i64::MIN]);
+        let s = acc.finish();
+        assert!(s.features.is_empty());
+        assert_eq!(s.failed[0].0, "index");
     }
 }

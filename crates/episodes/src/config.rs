@@ -147,6 +147,43 @@ pub struct ConfigSpec {
     /// Image work in parallel.
     #[serde(default)]
     pub images: ImagesSpec,
+    /// `[chunk]`: also build the training chunk dataset once the frame dataset is written.
+    #[serde(default)]
+    pub chunk: Option<ChunkSpec>,
+}
+
+/// `[chunk]`: the chunk dataset `convert` builds after the frame dataset (docs/chunk-dataset.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ChunkSpec {
+    /// Where to write it; relative paths are relative to the frame dataset's parent folder.
+    /// Default: `<output>-chunks` beside the frame dataset.
+    #[serde(default)]
+    pub output: Option<std::path::PathBuf>,
+    /// Actions per chunk (default 50).
+    #[serde(default = "default_horizon")]
+    pub horizon: usize,
+    /// State and action padding (default 32).
+    #[serde(default = "default_max_dim")]
+    pub max_dim: usize,
+    /// Fraction of episodes held out for validation (default 0.1).
+    #[serde(default = "default_val_fraction")]
+    pub val_fraction: f64,
+    /// Seed of the train/validation split (default 0).
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_horizon() -> usize {
+    50
+}
+
+fn default_max_dim() -> usize {
+    32
+}
+
+fn default_val_fraction() -> f64 {
+    0.1
 }
 
 /// `[sync]`: frame times and the defaults of every stream.

@@ -37,7 +37,7 @@ mod sync;
 mod time;
 
 pub use config::{
-    ActionSpec, CameraPlan, CameraSpec, ConfigSpec, ConvertConfig, Derive, EpisodesSpec,
+    ActionSpec, CameraPlan, CameraSpec, ChunkSpec, ConfigSpec, ConvertConfig, Derive, EpisodesSpec,
     FeatureSpec, Features, ImageFormat, ImagesSpec, MarkerWhen, OnErrorSpec, PartSpec,
     PngCompression, Policy, SizeSpec, StateSpec, SyncSpec, TaskFileSpec, TaskSpec, TimeSource,
 };

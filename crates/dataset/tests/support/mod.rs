@@ -31,10 +31,16 @@ pub fn robot_episode(e: usize, n: usize, dim: usize, fps: u32, task: &str) -> Ep
     let mut action = Vec::with_capacity(n * dim);
     let joint = |d: usize, t: f64| -> f64 {
         let f = 0.05 + 0.02 * d as f64 + 0.01 * (e % 5) as f64;
-        let phase = uniform(1000 + d as u64, e as u64) * 6.28;
-        (0.8 - 0.05 * d as f64) * (6.283 * f * t + phase).sin() + 0.1 * d as f64
+        let phase = uniform(1000 + d as u64, e as u64) * std::f64::consts::TAU;
+        (0.8 - 0.05 * d as f64) * (std::f64::consts::TAU * f * t + phase).sin() + 0.1 * d as f64
     };
-    let gripper = |f: usize| if (f / 60) % 2 == 0 { -1.0f32 } else { 1.0 };
+    let gripper = |f: usize| {
+        if (f / 60).is_multiple_of(2) {
+            -1.0f32
+        } else {
+            1.0
+        }
+    };
     for f in 0..n {
         let t = f as f64 / fps as f64;
         for d in 0..dim {
@@ -168,4 +174,31 @@ pub fn frame_state_action_bytes(root: &Path) -> u64 {
             b.get(STATE_KEY).copied().unwrap_or(0) + b.get(ACTION_KEY).copied().unwrap_or(0)
         })
         .sum()
+}
+
+/// An image column (`struct{bytes, path}`) with `bytes[row] = f(row, old)`.
+pub fn map_images(c: &ArrayRef, f: impl Fn(usize, &[u8]) -> Vec<u8>) -> ArrayRef {
+    use arrow_array::cast::AsArray;
+    use arrow_array::{Array, BinaryArray, StructArray};
+    let s = c.as_struct();
+    let bytes = s.column_by_name("bytes").expect("bytes").as_binary::<i32>();
+    let new: Vec<Vec<u8>> = (0..bytes.len()).map(|i| f(i, bytes.value(i))).collect();
+    let new = BinaryArray::from_iter_values(new.iter().map(|b| b.as_slice()));
+    let path = s.column_by_name("path").expect("path").clone();
+    Arc::new(
+        StructArray::try_new(
+            s.fields().clone(),
+            vec![Arc::new(new), path],
+            s.nulls().cloned(),
+        )
+        .expect("struct"),
+    )
+}
+
+/// Edits a JSON file in place.
+pub fn edit_json(path: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
+    let mut v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(path).expect("read json")).expect("json");
+    edit(&mut v);
+    std::fs::write(path, serde_json::to_vec_pretty(&v).expect("serialize")).expect("write json");
 }
