@@ -28,11 +28,13 @@ BILINEAR vs the `image` crate's).
 from __future__ import annotations
 
 import argparse
+import filecmp
 import io
 import json
 import os
 import platform
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -62,6 +64,13 @@ def run_quovla(args, jobs: int) -> dict:
             "seconds": statistics.median(walls), "seconds_all": walls,
             "cpu_s": statistics.median(r["cpu_s"] for r in runs), "rss_kib": max(r["rss_kib"] for r in runs),
             "dataset": str(out), "dataset_bytes": disk_bytes(out), "timer": "process wall"}
+
+
+def same_tree(a: Path, b: Path) -> bool:
+    """Every file of two dataset folders byte for byte."""
+    fa = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    fb = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    return fa == fb and all(filecmp.cmp(a / f, b / f, shallow=False) for f in fa)
 
 
 def run_timing(args) -> dict:
@@ -176,7 +185,8 @@ quovla extract only: read + sync + decode/resize/encode, no dataset written (cra
 codec floor: decode + resize_with_pad + encode alone for as many images per camera as frames, from memory
 (quovla_episodes::image::codec_floor, RAYON_NUM_THREADS={jobs}); its RSS column is the example's whole process
 (it holds every camera message of the log in memory for the floor). CPU of those two is not measured apart.
-check: the Python dataset against quovla's (same = equal frames, episodes, tasks, state/action/timestamp/index);
+check: --jobs 1 against --jobs 2, every file byte for byte (DESIGN §8: output independent of threads);
+the Python dataset against quovla's (same = equal frames, episodes, tasks, state/action/timestamp/index);
 px = mean |difference| of decoded pixels (grey levels), from different resize filters and JPEG encoders."""
 
 
@@ -211,7 +221,12 @@ def main() -> int:
     rows.append(q)
     if not args.no_jobs1 and args.jobs != 1:
         say("quovla convert --jobs 1")
-        rows.append(run_quovla(args, 1))
+        q1 = run_quovla(args, 1)
+        same = same_tree(Path(q["dataset"]), Path(q1["dataset"]))
+        q1["check"] = f"{'byte-identical to' if same else 'DIFFERS from'} --jobs {args.jobs}"
+        q1["identical_to_first"] = same
+        shutil.rmtree(q1["dataset"])  # only the first line's dataset is kept (bench/out stays small)
+        rows.append(q1)
     timing = None
     if args.timing_bin:
         say("timing example: extract only, then the codec floor")
@@ -237,6 +252,8 @@ def main() -> int:
         r["compare"] = c
         px = ", ".join(f"{k.removeprefix('observation.images.')} {v}" for k, v in c.get("mean_abs_pixel_diff", {}).items())
         r["check"] = ("same" if c["same"] else "DIFFERENT") + (f"; px {px}" if px else "")
+    if pyw is not None:
+        shutil.rmtree(pyw["dataset"])
     load_end = os.getloadavg()
 
     goals = []

@@ -10,8 +10,9 @@ venv). DESIGN §4: "LeRobot itself is the judge of compatibility".
 What it checks, with `LeRobotDataset("local/fixtures", root=ROOT)` (offline):
 - len / num_episodes / fps against meta/info.json;
 - ds[0]: keys, shapes and dtypes (cameras float32 C×H×W in [0, 1], state/action float32 [dim]),
-  every item's state/action/timestamp/indices equal to the Parquet rows (pyarrow), and the
-  camera tensors equal to Pillow's decode of the stored bytes / 255;
+  items' state/action/timestamp/indices equal to the Parquet rows (pyarrow; every item, or
+  --max-items evenly spaced, default 1000: an item costs LeRobot tens of ms), and the camera
+  tensors of about 40 of them equal to Pillow's decode of the stored bytes / 255;
 - ds.meta: fps, features, tasks, episodes (lengths, index ranges), stats (keys, shapes, and the
   state/action stats against numpy over the data);
 - a torch DataLoader over a few batches (num_workers 0 and 2);
@@ -72,6 +73,8 @@ def main() -> int:
     ap.add_argument("--repo-id", default="local/fixtures")
     ap.add_argument("--horizon", type=int, default=50)
     ap.add_argument("--batches", type=int, default=4)
+    ap.add_argument("--max-items", type=int, default=1000,
+                    help="compare at most this many items (evenly spaced) with the Parquet rows; 0 = all")
     args = ap.parse_args()
 
     import numpy as np
@@ -135,11 +138,13 @@ def main() -> int:
     check(item["timestamp"].dtype == torch.float32 and item["timestamp"].ndim == 0, "timestamp: float32 scalar")
     check(isinstance(item["task"], str) and item["task"] != "", f"task is a string: {item['task']!r}")
 
-    print("\n== every item against the Parquet rows")
+    items = range(len(ds)) if not args.max_items or args.max_items >= len(ds) else \
+        sorted(set(np.linspace(0, len(ds) - 1, args.max_items).round().astype(int).tolist()))
+    print(f"\n== {len(items)} of {len(ds)} items against the Parquet rows")
     bad_vec = bad_idx = bad_img = 0
-    probe = set(range(0, len(ds), max(1, len(ds) // 40))) | {len(ds) - 1}
+    probe = set(items[:: max(1, len(items) // 40)]) | {len(ds) - 1}
     img_col = {cam: table.column(cam) for cam in cams}
-    for i in range(len(ds)):
+    for i in items:
         it = ds[i]
         for k in vecs:
             if not np.array_equal(it[k].numpy(), vec_np[k][i]):
@@ -156,11 +161,11 @@ def main() -> int:
                 got = it[cam].permute(1, 2, 0).numpy()
                 if not np.allclose(got, ref, atol=1e-6):
                     bad_img += 1
-    check(bad_vec == 0, f"state/action of all {len(ds)} items equal the Parquet rows ({bad_vec} differ)")
-    check(bad_idx == 0, f"timestamp and indices of all items equal the Parquet rows ({bad_idx} differ)")
+    check(bad_vec == 0, f"state/action of {len(items)} items equal the Parquet rows ({bad_vec} differ)")
+    check(bad_idx == 0, f"timestamp and indices of {len(items)} items equal the Parquet rows ({bad_idx} differ)")
     check(bad_img == 0, f"camera tensors of {len(probe)} items = Pillow decode / 255 ({bad_img} differ)")
     ts_ok = all(abs(rows["timestamp"][i] - rows["frame_index"][i] / fps) < 1e-4 for i in range(len(ds)))
-    check(ts_ok, "timestamp == frame_index / fps (LeRobot's tolerance 1e-4 s)")
+    check(ts_ok, "every row: timestamp == frame_index / fps (LeRobot's tolerance 1e-4 s)")
 
     print("\n== ds.meta")
     meta = ds.meta

@@ -123,3 +123,13 @@ if [ "$SKIP_CONVERT" != 1 ]; then
   log "running convert (quovla, the codec floor, Python; table at the end)"
   "$PY" bench/bench_convert.py "${cargs[@]}"
 fi
+
+if [ "${SKIP_DATA:-0}" != 1 ]; then
+  # Stats over 10 M frames × 32 dims with quovla-stats and np.quantile on the same data in the
+  # same run (the bench binary runs numpy itself), then chunk-building and validate rows/s on a
+  # synthetic 100k-frame dataset.
+  log "running stats (quovla-stats vs numpy, 10 M × 32)"
+  "$CARGO" bench -p quovla-stats
+  log "running chunk and validate speed (100k frames)"
+  "$CARGO" test --release -p quovla-dataset --test speed -- --ignored --nocapture
+fi
