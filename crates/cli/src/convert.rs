@@ -371,8 +371,6 @@ pub fn run_convert(args: &ConvertArgs) -> anyhow::Result<ExitCode> {
     write_report(writer.temp_dir(), &reports)?;
     let summary = writer.finish()?;
     bar.finish_and_clear();
-    // openpi's norm_stats.json beside LeRobot's stats.json (replaced atomically on its own).
-    quovla_dataset::restats(&summary.root).context("writing meta/norm_stats.json")?;
     if let Some(chunk) = &config.spec().chunk {
         let target = chunk_target(&args.output, chunk.output.as_deref());
         let chunks = quovla_dataset::build_chunks(
@@ -586,7 +584,6 @@ pub fn run_merge(args: &MergeArgs) -> anyhow::Result<ExitCode> {
     }
     write_report(writer.temp_dir(), &reports)?;
     let summary = writer.finish()?;
-    quovla_dataset::restats(&summary.root).context("writing meta/norm_stats.json")?;
     if !args.quiet {
         eprintln!(
             "merged {} shards into {}: {} episodes, {} frames, {} tasks; {:.1} s",

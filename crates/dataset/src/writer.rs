@@ -707,17 +707,33 @@ impl DatasetWriter {
         Ok(out)
     }
 
+    /// `meta/stats.json`, and openpi's `meta/norm_stats.json` from the same exact stats, both
+    /// inside the temporary folder so they appear with the dataset (no second pass later).
     fn write_stats(&self) -> Result<()> {
         let mut m = serde_json::Map::new();
+        let mut state = None;
+        let mut action = None;
         for ((key, f), s) in self.features.iter().zip(self.dataset_stats()?) {
             if let Some(s) = s {
                 m.insert(key.to_string(), s.to_json(f.dtype == "image"));
+                match key {
+                    crate::spec::STATE_KEY => state = Some(s),
+                    crate::spec::ACTION_KEY => action = Some(s),
+                    _ => {}
+                }
             }
         }
         // serde_json's map sorts keys; LeRobot's order is arbitrary (a set), so sorted is fine
         // and stable.
         let bytes = layout::to_pretty_json(&serde_json::Value::Object(m));
-        write_file(&layout::join(&self.tmp, layout::STATS_PATH), &bytes)
+        write_file(&layout::join(&self.tmp, layout::STATS_PATH), &bytes)?;
+        if let Some(norm) = crate::restats::norm_stats_from(state.as_ref(), action.as_ref()) {
+            write_file(
+                &layout::join(&self.tmp, crate::restats::NORM_STATS_PATH),
+                &crate::restats::norm_stats_json(&norm),
+            )?;
+        }
+        Ok(())
     }
 
     fn write_tasks_table(&self) -> Result<()> {

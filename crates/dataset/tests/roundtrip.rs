@@ -20,12 +20,20 @@ fn layout_has_exactly_the_lerobot_files() {
             "data/chunk-000/file-000.parquet",
             "meta/episodes/chunk-000/file-000.parquet",
             "meta/info.json",
+            "meta/norm_stats.json",
             "meta/stats.json",
             "meta/tasks.parquet",
         ]
     );
     // Nothing but the dataset is left beside it.
     assert_eq!(entries(tmp.path()), vec!["ds"]);
+    // The writer's norm stats are the ones `quovla stats` recomputes from the data.
+    let norm = std::fs::read(target.join("meta/norm_stats.json")).expect("norm stats");
+    restats(&target).expect("restats");
+    assert_eq!(
+        std::fs::read(target.join("meta/norm_stats.json")).expect("norm stats"),
+        norm
+    );
 
     let info: serde_json::Value =
         serde_json::from_slice(&std::fs::read(target.join("meta/info.json")).expect("info"))
