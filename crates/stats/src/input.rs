@@ -89,6 +89,26 @@ impl<'a> Batch<'a> {
             Batch::Columns(cols) => (cols[dim], start, 1),
         }
     }
+
+    /// Feeds the batch's `rows` rows to one state per dimension, `BLOCK_ROWS` rows at a time
+    /// (so a dimension's block stays in cache while its state is updated): `update(state,
+    /// slice, offset, stride, len)`, as [`Batch::column`] describes the strided walk.
+    pub(crate) fn feed<S>(
+        &self,
+        rows: usize,
+        per_dim: &mut [S],
+        mut update: impl FnMut(&mut S, &'a [f32], usize, usize, usize),
+    ) {
+        let mut start = 0;
+        while start < rows {
+            let len = BLOCK_ROWS.min(rows - start);
+            for (dim, state) in per_dim.iter_mut().enumerate() {
+                let (data, offset, stride) = self.column(dim, start);
+                update(state, data, offset, stride, len);
+            }
+            start += len;
+        }
+    }
 }
 
 /// Calls `f(bits)` for the `len` values of one dimension starting at `offset`, `stride`

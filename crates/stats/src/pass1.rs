@@ -3,7 +3,7 @@
 use std::fmt;
 
 use crate::exact::ExactSums;
-use crate::input::{for_each_bits, Batch, BLOCK_ROWS};
+use crate::input::{for_each_bits, Batch};
 use crate::key::{key_of, BUCKETS};
 use crate::StatsError;
 
@@ -136,15 +136,11 @@ impl Pass1 {
 
     fn update_batch(&mut self, batch: Batch<'_>) -> Result<(), StatsError> {
         let (batch, rows) = batch.validated(self.dims)?;
-        let mut start = 0;
-        while start < rows {
-            let len = BLOCK_ROWS.min(rows - start);
-            for (dim, state) in self.per_dim.iter_mut().enumerate() {
-                let (data, offset, stride) = batch.column(dim, start);
-                state.update(data, offset, stride, len);
-            }
-            start += len;
-        }
+        batch.feed(
+            rows,
+            &mut self.per_dim,
+            |state, data, offset, stride, len| state.update(data, offset, stride, len),
+        );
         self.count += rows as u64;
         Ok(())
     }

@@ -2,7 +2,7 @@
 
 use std::fmt;
 
-use crate::input::{for_each_bits, Batch, BLOCK_ROWS};
+use crate::input::{for_each_bits, Batch};
 use crate::key::{key_of, value_of, BUCKETS};
 use crate::pass1::{Pass1, Summary};
 use crate::stats::{numpy_lerp, Stats, QUANTILES};
@@ -301,15 +301,11 @@ impl Pass2 {
 
     fn update_batch(&mut self, batch: Batch<'_>) -> Result<(), StatsError> {
         let (batch, rows) = batch.validated(self.dims)?;
-        let mut start = 0;
-        while start < rows {
-            let len = BLOCK_ROWS.min(rows - start);
-            for (dim, state) in self.per_dim.iter_mut().enumerate() {
-                let (data, offset, stride) = batch.column(dim, start);
-                state.update(data, offset, stride, len);
-            }
-            start += len;
-        }
+        batch.feed(
+            rows,
+            &mut self.per_dim,
+            |state, data, offset, stride, len| state.update(data, offset, stride, len),
+        );
         self.seen += rows as u64;
         Ok(())
     }
