@@ -429,14 +429,7 @@ pub(crate) fn vectors(path: &Path, name: &str, a: &dyn Array) -> Result<(usize, 
             })?;
             return Ok((dim, values.to_vec()));
         }
-        DataType::List(_) => {
-            let l = a.as_list::<i32>();
-            (0..l.len()).map(|i| l.value(i)).collect()
-        }
-        DataType::LargeList(_) => {
-            let l = a.as_list::<i64>();
-            (0..l.len()).map(|i| l.value(i)).collect()
-        }
+        DataType::List(_) | DataType::LargeList(_) => list_rows(a).unwrap_or_default(),
         t => {
             return Err(Error::format(
                 path,
@@ -538,17 +531,25 @@ pub(crate) fn strings(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<Stri
     })
 }
 
-/// `list<string>` (or large list, or a bare string) per row.
-fn string_lists(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<Vec<String>>> {
-    let rows: Vec<ArrayRef> = match a.data_type() {
+/// The rows of a list or large-list column, each as its own array; `None` for other types.
+fn list_rows(a: &dyn Array) -> Option<Vec<ArrayRef>> {
+    match a.data_type() {
         DataType::List(_) => {
             let l = a.as_list::<i32>();
-            (0..l.len()).map(|i| l.value(i)).collect()
+            Some((0..l.len()).map(|i| l.value(i)).collect())
         }
         DataType::LargeList(_) => {
             let l = a.as_list::<i64>();
-            (0..l.len()).map(|i| l.value(i)).collect()
+            Some((0..l.len()).map(|i| l.value(i)).collect())
         }
+        _ => None,
+    }
+}
+
+/// `list<string>` (or large list, or a bare string) per row.
+fn string_lists(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<Vec<String>>> {
+    let rows: Vec<ArrayRef> = match a.data_type() {
+        DataType::List(_) | DataType::LargeList(_) => list_rows(a).unwrap_or_default(),
         _ => {
             return Ok(strings(path, name, a)?
                 .into_iter()
