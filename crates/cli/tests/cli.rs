@@ -4,19 +4,10 @@
 
 #![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn quovla(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_quovla"))
-        .args(args)
-        .output()
-        .expect("run quovla")
-}
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+mod common;
+use common::{quovla, repo};
 
 fn fixture(rel: &str) -> String {
     repo().join("fixtures").join(rel).display().to_string()

@@ -7,18 +7,10 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn quovla(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_quovla"))
-        .args(args)
-        .output()
-        .expect("run quovla")
-}
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+mod common;
+use common::{quovla, repo};
 
 fn s(p: &Path) -> String {
     p.display().to_string()
