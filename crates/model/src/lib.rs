@@ -1,0 +1,12 @@
+//! QuoVLA in candle: the π0.5-style model (SigLIP vision tower, Gemma prefix over image and
+//! prompt tokens, Gemma action expert with adaRMS time conditioning), the quantized quotient
+//! block with its gated straight-through estimator, and the dual-branch objective of the paper
+//! (DESIGN §6–7).
+//!
+//! Every layer is built from candle ops that have a backward pass: candle-nn's fused kernels
+//! (`softmax_last_dim`, `rms_norm`, `layer_norm`, `rope`, `sdpa`) silently cut the graph, so
+//! this crate does not use them.
+
+pub mod rng;
+
+pub use rng::Rng;
