@@ -13,6 +13,7 @@ mod cat;
 mod chunk_cmd;
 mod convert;
 mod inspect;
+mod objective_cmd;
 mod stats_cmd;
 mod timefmt;
 mod validate_cmd;
@@ -64,6 +65,8 @@ enum Command {
     Chunk(chunk_cmd::Args),
     /// Check a frame or chunk dataset; exit 1 on any error.
     Validate(validate_cmd::Args),
+    /// Evaluate the QuoVLA objective's pieces on given tensors (the trainer's own functions).
+    Objective(objective_cmd::Args),
 }
 
 fn main() -> ExitCode {
@@ -81,6 +84,7 @@ fn main() -> ExitCode {
         Command::Stats(args) => stats_cmd::run(&args),
         Command::Chunk(args) => chunk_cmd::run(&args),
         Command::Validate(args) => validate_cmd::run(&args),
+        Command::Objective(args) => objective_cmd::run(&args),
     };
     match result {
         Ok(code) => code,

@@ -10,3 +10,18 @@
 pub mod rng;
 
 pub use rng::Rng;
+pub mod config;
+pub mod error;
+pub mod model;
+pub mod objective;
+pub mod ops;
+pub mod params;
+pub mod quotient;
+pub mod tokenizer;
+pub mod weights;
+
+pub use config::{ModelConfig, ObjectiveConfig, QuotientConfig, Ste};
+pub use error::{ModelError, Result};
+pub use model::{FlowNoise, Prefix, PrefixInput, QuoVla, StepMetrics, StepOutput, TrainInput};
+pub use params::Params;
+pub use tokenizer::{PromptFormat, Tokenizer, Tokens};

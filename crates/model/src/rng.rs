@@ -121,7 +121,10 @@ mod tests {
         let mut resumed: Rng = serde_json::from_str(&saved).expect("deserialize");
         let rest2: Vec<u64> = (0..5).map(|_| resumed.next_u64()).collect();
         assert_eq!(rest, rest2);
-        assert_ne!(Rng::derive(7, "noise").next_u64(), Rng::derive(7, "init").next_u64());
+        assert_ne!(
+            Rng::derive(7, "noise").next_u64(),
+            Rng::derive(7, "init").next_u64()
+        );
     }
 
     #[test]
@@ -140,6 +143,9 @@ mod tests {
         for _ in 0..30_000 {
             counts[r.below(3) as usize] += 1;
         }
-        assert!(counts.iter().all(|&c| (9_000..11_000).contains(&c)), "{counts:?}");
+        assert!(
+            counts.iter().all(|&c| (9_000..11_000).contains(&c)),
+            "{counts:?}"
+        );
     }
 }

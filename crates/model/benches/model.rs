@@ -1,0 +1,134 @@
+//! `cargo bench -p quovla-model`: forward, backward and a full step of the `tiny` preset at
+//! batch 8 on the CPU, and what the quotient block and the raw branch cost on top of the
+//! plain π0.5 forward (quotient off, no raw branch).
+//!
+//! Plain std timing (median of N runs after a warm-up), so it needs no bench framework.
+//! Set `QUOVLA_BENCH_ITERS` to change N (default 10) and `QUOVLA_BENCH_JSON` to a path to
+//! also write the numbers as JSON.
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use quovla_model::{
+    FlowNoise, ModelConfig, ObjectiveConfig, PrefixInput, PromptFormat, QuoVla, Rng, Tokenizer,
+    TrainInput,
+};
+
+fn batch(model: &QuoVla, b: usize) -> Result<(TrainInput, FlowNoise), Box<dyn std::error::Error>> {
+    let c = model.config();
+    let d = Device::Cpu;
+    let s = c.vision.image_size;
+    let mut rng = Rng::new(1);
+    let mut images = Vec::new();
+    for _ in 0..2 {
+        images.push(
+            Tensor::from_vec(rng.normal_vec(b * 3 * s * s, 0.5), (b, 3, s, s), &d)?
+                .clamp(-1.0, 1.0)?,
+        );
+    }
+    let tokens = (0..b)
+        .map(|i| {
+            Tokenizer::Bytes.encode(
+                &format!("move to the red block {i}"),
+                None,
+                PromptFormat::Plain,
+                c.max_token_len,
+            )
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let actions = Tensor::from_vec(
+        rng.normal_vec(b * c.horizon * c.action_dim, 0.5),
+        (b, c.horizon, c.action_dim),
+        &d,
+    )?;
+    let flow = FlowNoise::draw(&mut rng, b, c.horizon, c.action_dim, &d)?;
+    Ok((
+        TrainInput {
+            prefix: PrefixInput {
+                images,
+                image_masks: vec![vec![true; b]; 2],
+                tokens,
+            },
+            actions,
+            real_action_dims: 7,
+        },
+        flow,
+    ))
+}
+
+fn median_ms(
+    iters: usize,
+    mut f: impl FnMut() -> Result<(), Box<dyn std::error::Error>>,
+) -> Result<f64, Box<dyn std::error::Error>> {
+    f()?;
+    let mut t = Vec::with_capacity(iters);
+    for _ in 0..iters {
+        let start = Instant::now();
+        f()?;
+        t.push(start.elapsed().as_secs_f64() * 1e3);
+    }
+    t.sort_by(f64::total_cmp);
+    Ok(t[t.len() / 2])
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let iters: usize = std::env::var("QUOVLA_BENCH_ITERS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(10);
+    let b = 8;
+    let mut results = serde_json::Map::new();
+    let variants = [
+        ("quovla (quotient + raw branch)", true, true),
+        ("quotient, no raw branch", true, false),
+        (
+            "plain pi05 forward (no quotient, no raw branch)",
+            false,
+            false,
+        ),
+    ];
+    println!(
+        "tiny preset, batch {b}, CPU ({} threads), median of {iters}",
+        rayon_threads()
+    );
+    for (name, quotient, dual) in variants {
+        let mut c = ModelConfig::tiny();
+        c.quotient.enabled = quotient;
+        let model = QuoVla::new(c, 0, &Device::Cpu)?;
+        let (input, flow) = batch(&model, b)?;
+        let objective = ObjectiveConfig {
+            dual_branch: dual,
+            ..Default::default()
+        };
+        let forward = median_ms(iters, || {
+            model.loss(&input, &flow, &objective)?;
+            Ok(())
+        })?;
+        let step = median_ms(iters, || {
+            let out = model.loss(&input, &flow, &objective)?;
+            let grads = out.loss.backward()?;
+            for (_, var) in model.params().vars() {
+                if let Some(g) = grads.get(var.as_tensor()) {
+                    // A plain SGD update stands in for the optimizer (the trainer's AdamW is
+                    // benchmarked with the trainer).
+                    var.set(&(var.as_tensor() - (g * 1e-6)?)?)?;
+                }
+            }
+            Ok(())
+        })?;
+        let backward = step - forward;
+        println!("{name:<50} forward {forward:8.1} ms  backward+update {backward:8.1} ms  step {step:8.1} ms  ({:.1} samples/s)", b as f64 * 1e3 / step);
+        results.insert(
+            name.into(),
+            serde_json::json!({"forward_ms": forward, "backward_ms": backward, "step_ms": step}),
+        );
+    }
+    if let Ok(path) = std::env::var("QUOVLA_BENCH_JSON") {
+        std::fs::write(path, serde_json::to_string_pretty(&results)?)?;
+    }
+    Ok(())
+}
+
+fn rayon_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}

@@ -1,0 +1,609 @@
+//! Model sizes (the `tiny` and `pi05` presets), the quotient block and objective switches,
+//! and the list of every parameter with its shape — the one source of truth that
+//! initialization, weight loading, checkpoints and the parameter count all read.
+
+use serde::{Deserialize, Serialize};
+
+/// SigLIP vision tower sizes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VisionConfig {
+    /// Input side in pixels (square).
+    pub image_size: usize,
+    /// Patch side in pixels.
+    pub patch_size: usize,
+    /// Hidden width.
+    pub width: usize,
+    /// Encoder layers.
+    pub layers: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// MLP hidden width.
+    pub mlp: usize,
+}
+
+impl VisionConfig {
+    /// Tokens per image.
+    pub fn tokens(&self) -> usize {
+        (self.image_size / self.patch_size).pow(2)
+    }
+}
+
+/// A Gemma decoder's sizes (the VLM or the action expert).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GemmaConfig {
+    /// Hidden width.
+    pub width: usize,
+    /// Decoder layers.
+    pub layers: usize,
+    /// Query heads.
+    pub heads: usize,
+    /// Key/value heads (grouped-query attention).
+    pub kv_heads: usize,
+    /// Width of one head.
+    pub head_dim: usize,
+    /// GeGLU hidden width.
+    pub mlp: usize,
+}
+
+/// The straight-through estimator used for the quantizer.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Ste {
+    /// `g = g_min + (1 − g_min)·σ(α)`, α trainable (the paper's).
+    Gated,
+    /// `g ≡ 1` (Table 5's "standard STE").
+    Standard,
+}
+
+/// The quotient block between the VLM prefix and the action expert.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct QuotientConfig {
+    /// `false`: no block at all, `H̃ = H` and the raw branch is off (Table 5's "w/o quant").
+    pub enabled: bool,
+    /// `L_q`, the number of blocks (the quantizer sits in every block).
+    pub layers: usize,
+    /// Attention heads of the block's MHA.
+    pub heads: usize,
+    /// MLP hidden width (the block is a standard post-LN Transformer layer around Q_b).
+    pub mlp: usize,
+    /// Quantizer bits `b`.
+    pub bits: u32,
+    /// Which STE.
+    pub ste: Ste,
+    /// Lower bound of the gate.
+    pub g_min: f64,
+    /// Initial α.
+    pub alpha_init: f64,
+}
+
+/// The objective's switches and weights (DESIGN §6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObjectiveConfig {
+    /// `false`: `L = L_q` and no raw branch is computed (Table 5's "w/o dual branch").
+    pub dual_branch: bool,
+    /// λ_tc (0 = Table 5's "w/o constraint").
+    pub lambda_tc: f64,
+    /// λ1, weight of the first-difference term of C(v).
+    pub lambda1: f64,
+    /// λ2, weight of the second-difference term of C(v).
+    pub lambda2: f64,
+}
+
+impl Default for ObjectiveConfig {
+    fn default() -> Self {
+        ObjectiveConfig {
+            dual_branch: true,
+            lambda_tc: 0.3,
+            lambda1: 1.0,
+            lambda2: 1.0,
+        }
+    }
+}
+
+/// The whole model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// Preset name this came from (`tiny`, `pi05`).
+    pub preset: String,
+    /// Vision tower.
+    pub vision: VisionConfig,
+    /// The VLM's Gemma.
+    pub vlm: GemmaConfig,
+    /// Token vocabulary size of the VLM.
+    pub vocab: usize,
+    /// The action expert's Gemma.
+    pub expert: GemmaConfig,
+    /// Quotient block.
+    pub quotient: QuotientConfig,
+    /// Action chunk length `T`.
+    pub horizon: usize,
+    /// Padded action (and state) dimension `D`.
+    pub action_dim: usize,
+    /// Prompt tokens (padded/truncated to this many).
+    pub max_token_len: usize,
+    /// RMSNorm epsilon of both Gemmas.
+    pub rms_eps: f64,
+    /// LayerNorm epsilon of SigLIP and the quotient block.
+    pub ln_eps: f64,
+    /// RoPE base.
+    pub rope_theta: f64,
+}
+
+impl ModelConfig {
+    /// The preset of that name.
+    pub fn preset(name: &str) -> Option<ModelConfig> {
+        match name {
+            "tiny" => Some(Self::tiny()),
+            "pi05" => Some(Self::pi05()),
+            _ => None,
+        }
+    }
+
+    /// A few million parameters: trains on two CPU cores in minutes.
+    pub fn tiny() -> ModelConfig {
+        ModelConfig {
+            preset: "tiny".into(),
+            vision: VisionConfig {
+                image_size: 64,
+                patch_size: 8,
+                width: 128,
+                layers: 2,
+                heads: 4,
+                mlp: 256,
+            },
+            vlm: GemmaConfig {
+                width: 256,
+                layers: 2,
+                heads: 4,
+                kv_heads: 1,
+                head_dim: 64,
+                mlp: 768,
+            },
+            vocab: crate::tokenizer::BYTE_VOCAB,
+            expert: GemmaConfig {
+                width: 128,
+                layers: 2,
+                heads: 4,
+                kv_heads: 1,
+                head_dim: 64,
+                mlp: 512,
+            },
+            quotient: QuotientConfig {
+                enabled: true,
+                layers: 1,
+                heads: 8,
+                mlp: 1024,
+                bits: 8,
+                ste: Ste::Gated,
+                g_min: 0.1,
+                alpha_init: 0.0,
+            },
+            horizon: 50,
+            action_dim: 32,
+            max_token_len: 64,
+            rms_eps: 1e-6,
+            ln_eps: 1e-6,
+            rope_theta: 10_000.0,
+        }
+    }
+
+    /// π0.5's real sizes (openpi): SigLIP So400m/14, Gemma 2B, Gemma-300M action expert.
+    pub fn pi05() -> ModelConfig {
+        ModelConfig {
+            preset: "pi05".into(),
+            vision: VisionConfig {
+                image_size: 224,
+                patch_size: 14,
+                width: 1152,
+                layers: 27,
+                heads: 16,
+                mlp: 4304,
+            },
+            vlm: GemmaConfig {
+                width: 2048,
+                layers: 18,
+                heads: 8,
+                kv_heads: 1,
+                head_dim: 256,
+                mlp: 16_384,
+            },
+            vocab: 257_152,
+            expert: GemmaConfig {
+                width: 1024,
+                layers: 18,
+                heads: 8,
+                kv_heads: 1,
+                head_dim: 256,
+                mlp: 4096,
+            },
+            quotient: QuotientConfig {
+                enabled: true,
+                layers: 1,
+                heads: 8,
+                mlp: 8192,
+                bits: 8,
+                ste: Ste::Gated,
+                g_min: 0.1,
+                alpha_init: 0.0,
+            },
+            horizon: 50,
+            action_dim: 32,
+            max_token_len: 200,
+            rms_eps: 1e-6,
+            ln_eps: 1e-6,
+            rope_theta: 10_000.0,
+        }
+    }
+
+    /// Checks the sizes fit together (head splits, the expert's prefix projections).
+    pub fn check(&self) -> Result<(), String> {
+        let v = &self.vision;
+        if v.patch_size == 0 || v.image_size % v.patch_size != 0 {
+            return Err(format!(
+                "vision.image_size {} is not a multiple of patch_size {}",
+                v.image_size, v.patch_size
+            ));
+        }
+        if v.heads == 0 || v.width % v.heads != 0 {
+            return Err(format!(
+                "vision.width {} not divisible by heads {}",
+                v.width, v.heads
+            ));
+        }
+        for (name, g) in [("vlm", &self.vlm), ("expert", &self.expert)] {
+            if g.kv_heads == 0 || g.heads % g.kv_heads != 0 {
+                return Err(format!(
+                    "{name}.heads {} not a multiple of kv_heads {}",
+                    g.heads, g.kv_heads
+                ));
+            }
+            if g.head_dim % 2 != 0 {
+                return Err(format!(
+                    "{name}.head_dim {} must be even (RoPE)",
+                    g.head_dim
+                ));
+            }
+        }
+        if self.expert.kv_heads * self.expert.head_dim != self.vlm.kv_heads * self.vlm.head_dim {
+            return Err("expert kv_heads·head_dim must equal the VLM's (the expert's prefix projections start from the VLM's)".into());
+        }
+        let q = &self.quotient;
+        if q.enabled {
+            if q.layers == 0 {
+                return Err("quotient.layers must be at least 1".into());
+            }
+            if q.heads == 0 || self.vlm.width % q.heads != 0 {
+                return Err(format!(
+                    "quotient.heads {} must divide the VLM width {}",
+                    q.heads, self.vlm.width
+                ));
+            }
+            if !(2..=16).contains(&q.bits) {
+                return Err(format!("quotient.bits {} outside 2..=16", q.bits));
+            }
+            if !(0.0..=1.0).contains(&q.g_min) {
+                return Err(format!("quotient.g_min {} outside [0, 1]", q.g_min));
+            }
+        }
+        if self.horizon < 3 {
+            return Err("horizon must be at least 3 (C(v) uses second differences)".into());
+        }
+        Ok(())
+    }
+
+    /// Every parameter: name, shape and how a fresh model initializes it, in name order.
+    pub fn param_specs(&self) -> Vec<ParamSpec> {
+        let mut s = Specs::default();
+        let v = &self.vision;
+        let vt = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
+        s.add(
+            format!("{vt}.embeddings.patch_embedding.weight"),
+            &[v.width, 3, v.patch_size, v.patch_size],
+            Init::Normal(0.02),
+        );
+        s.add(
+            format!("{vt}.embeddings.patch_embedding.bias"),
+            &[v.width],
+            Init::Zeros,
+        );
+        s.add(
+            format!("{vt}.embeddings.position_embedding.weight"),
+            &[v.tokens(), v.width],
+            Init::Normal(0.02),
+        );
+        for i in 0..v.layers {
+            let p = format!("{vt}.encoder.layers.{i}");
+            for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+                s.linear(&format!("{p}.self_attn.{proj}"), v.width, v.width, true);
+            }
+            s.layer_norm(&format!("{p}.layer_norm1"), v.width);
+            s.layer_norm(&format!("{p}.layer_norm2"), v.width);
+            s.linear(&format!("{p}.mlp.fc1"), v.width, v.mlp, true);
+            s.linear(&format!("{p}.mlp.fc2"), v.mlp, v.width, true);
+        }
+        s.layer_norm(&format!("{vt}.post_layernorm"), v.width);
+        s.linear(
+            "paligemma_with_expert.paligemma.model.multi_modal_projector.linear",
+            v.width,
+            self.vlm.width,
+            true,
+        );
+        s.add(
+            "paligemma_with_expert.paligemma.lm_head.weight".into(),
+            &[self.vocab, self.vlm.width],
+            Init::Normal(0.02),
+        );
+        let lm = "paligemma_with_expert.paligemma.model.language_model";
+        for i in 0..self.vlm.layers {
+            gemma_layer(&mut s, &format!("{lm}.layers.{i}"), &self.vlm, None);
+        }
+        s.add(format!("{lm}.norm.weight"), &[self.vlm.width], Init::Zeros);
+
+        let e = &self.expert;
+        let ex = "paligemma_with_expert.gemma_expert.model";
+        for i in 0..e.layers {
+            gemma_layer(&mut s, &format!("{ex}.layers.{i}"), e, Some(e.width));
+            // The expert's own projections of the prefix it is given (DESIGN §6).
+            let kv = e.kv_heads * e.head_dim;
+            s.linear(
+                &format!("quovla.expert_prefix.layers.{i}.k_proj"),
+                self.vlm.width,
+                kv,
+                false,
+            );
+            s.linear(
+                &format!("quovla.expert_prefix.layers.{i}.v_proj"),
+                self.vlm.width,
+                kv,
+                false,
+            );
+        }
+        s.linear(&format!("{ex}.norm.dense"), e.width, 3 * e.width, true);
+        s.set_init(&format!("{ex}.norm.dense.weight"), Init::Zeros);
+        s.linear("action_in_proj", self.action_dim, e.width, true);
+        s.linear("action_out_proj", e.width, self.action_dim, true);
+        s.linear("time_mlp_in", e.width, e.width, true);
+        s.linear("time_mlp_out", e.width, e.width, true);
+
+        let q = &self.quotient;
+        if q.enabled {
+            let d = self.vlm.width;
+            for l in 0..q.layers {
+                let p = format!("quovla.quotient.layers.{l}");
+                for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+                    s.linear(&format!("{p}.attn.{proj}"), d, d, true);
+                }
+                s.layer_norm(&format!("{p}.ln_attn"), d);
+                s.linear(&format!("{p}.mlp.fc1"), d, q.mlp, true);
+                s.linear(&format!("{p}.mlp.fc2"), q.mlp, d, true);
+                s.layer_norm(&format!("{p}.ln_mlp"), d);
+            }
+            if q.ste == Ste::Gated {
+                s.add(
+                    "quovla.quotient.alpha".into(),
+                    &[1],
+                    Init::Constant(q.alpha_init),
+                );
+            }
+        }
+        s.0.sort_by(|a, b| a.name.cmp(&b.name));
+        s.0
+    }
+
+    /// Parameter counts by part, computed from the shapes alone (nothing allocated).
+    pub fn param_count(&self) -> ParamCount {
+        let mut c = ParamCount::default();
+        for spec in self.param_specs() {
+            let n: usize = spec.shape.iter().product();
+            let n = n as u64;
+            let name = spec.name.as_str();
+            if name.contains(".vision_tower.") {
+                c.vision += n;
+            } else if name.contains("multi_modal_projector") {
+                c.projector += n;
+            } else if name.ends_with("lm_head.weight") {
+                c.token_embedding += n;
+            } else if name.contains(".language_model.") {
+                c.gemma += n;
+            } else if name.starts_with("quovla.expert_prefix.") {
+                c.expert_prefix += n;
+            } else if name.contains(".gemma_expert.") && name.contains(".dense.") {
+                c.expert_adarms += n;
+            } else if name.contains(".gemma_expert.") {
+                c.expert += n;
+            } else if name.starts_with("quovla.quotient.") {
+                c.quotient += n;
+            } else {
+                c.action_heads += n;
+            }
+        }
+        c
+    }
+}
+
+/// Parameter counts by part (see [`ModelConfig::param_count`]).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+pub struct ParamCount {
+    /// SigLIP.
+    pub vision: u64,
+    /// The linear projector.
+    pub projector: u64,
+    /// The (tied) token embedding.
+    pub token_embedding: u64,
+    /// Gemma layers and final norm.
+    pub gemma: u64,
+    /// The action expert's layers (attention and MLP).
+    pub expert: u64,
+    /// The expert's adaRMS modulation dense layers.
+    pub expert_adarms: u64,
+    /// The expert's projections of the prefix (quovla's addition).
+    pub expert_prefix: u64,
+    /// `action_in_proj`, `action_out_proj`, `time_mlp_in`, `time_mlp_out`.
+    pub action_heads: u64,
+    /// The quotient block(s) and α.
+    pub quotient: u64,
+}
+
+impl ParamCount {
+    /// Everything.
+    pub fn total(&self) -> u64 {
+        self.vision
+            + self.projector
+            + self.token_embedding
+            + self.gemma
+            + self.expert
+            + self.expert_adarms
+            + self.expert_prefix
+            + self.action_heads
+            + self.quotient
+    }
+}
+
+/// How a fresh parameter starts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Init {
+    /// Normal with this standard deviation.
+    Normal(f64),
+    /// All zeros.
+    Zeros,
+    /// All ones.
+    Ones,
+    /// One value everywhere.
+    Constant(f64),
+}
+
+/// One parameter.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamSpec {
+    /// Its name (openpi's PyTorch key where openpi has the tensor, `quovla.*` otherwise).
+    pub name: String,
+    /// Its shape.
+    pub shape: Vec<usize>,
+    /// Its fresh value.
+    pub init: Init,
+}
+
+#[derive(Default)]
+struct Specs(Vec<ParamSpec>);
+
+impl Specs {
+    fn add(&mut self, name: String, shape: &[usize], init: Init) {
+        self.0.push(ParamSpec {
+            name,
+            shape: shape.to_vec(),
+            init,
+        });
+    }
+
+    fn linear(&mut self, prefix: &str, fan_in: usize, fan_out: usize, bias: bool) {
+        // Normal(0, 1/√fan_in): unit-variance outputs for unit-variance inputs.
+        let std = 1.0 / (fan_in as f64).sqrt();
+        self.add(
+            format!("{prefix}.weight"),
+            &[fan_out, fan_in],
+            Init::Normal(std),
+        );
+        if bias {
+            self.add(format!("{prefix}.bias"), &[fan_out], Init::Zeros);
+        }
+    }
+
+    fn layer_norm(&mut self, prefix: &str, width: usize) {
+        self.add(format!("{prefix}.weight"), &[width], Init::Ones);
+        self.add(format!("{prefix}.bias"), &[width], Init::Zeros);
+    }
+
+    fn set_init(&mut self, name: &str, init: Init) {
+        if let Some(s) = self.0.iter_mut().find(|s| s.name == name) {
+            s.init = init;
+        }
+    }
+}
+
+/// One Gemma decoder layer; `cond` = Some(width of the conditioning) for adaRMS norms.
+fn gemma_layer(s: &mut Specs, p: &str, g: &GemmaConfig, cond: Option<usize>) {
+    let q = g.heads * g.head_dim;
+    let kv = g.kv_heads * g.head_dim;
+    s.linear(&format!("{p}.self_attn.q_proj"), g.width, q, false);
+    s.linear(&format!("{p}.self_attn.k_proj"), g.width, kv, false);
+    s.linear(&format!("{p}.self_attn.v_proj"), g.width, kv, false);
+    s.linear(&format!("{p}.self_attn.o_proj"), q, g.width, false);
+    s.linear(&format!("{p}.mlp.gate_proj"), g.width, g.mlp, false);
+    s.linear(&format!("{p}.mlp.up_proj"), g.width, g.mlp, false);
+    s.linear(&format!("{p}.mlp.down_proj"), g.mlp, g.width, false);
+    for norm in ["input_layernorm", "post_attention_layernorm"] {
+        match cond {
+            // openpi initializes the modulation to zero: scale = shift = gate = 0, so each
+            // expert layer starts as the identity.
+            Some(c) => {
+                s.linear(&format!("{p}.{norm}.dense"), c, 3 * g.width, true);
+                s.set_init(&format!("{p}.{norm}.dense.weight"), Init::Zeros);
+            }
+            None => s.add(format!("{p}.{norm}.weight"), &[g.width], Init::Zeros),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pi05_parameter_count_matches_openpi() {
+        let c = ModelConfig::pi05().param_count();
+        // openpi's π0.5 PyTorch checkpoint, by part (millions, one decimal).
+        // SigLIP So400m/14 without its pooling head: 412.4 M.
+        assert_eq!(c.vision, 412_442_352);
+        // 1152 → 2048 with bias: 2.4 M.
+        assert_eq!(c.projector, 2_361_344);
+        // 257 152 × 2048 = 526.65 M (the "526.7 M").
+        assert_eq!(c.token_embedding, 526_647_296);
+        // 18 × (attention 9 437 184 + GeGLU 100 663 296 + two norms) + final norm: 1981.9 M.
+        assert_eq!(c.gemma, 1_981_884_416);
+        assert_eq!(c.expert, 311_427_072); // 18 × (attention 4 718 592 + MLP 12 582 912)
+                                           // Two adaRMS dense layers per expert layer plus the final norm's: 1024 → 3·1024.
+        assert_eq!(c.expert_adarms, 37 * (1024 * 3072 + 3072));
+        assert_eq!(c.expert_prefix, 18 * 2 * 2048 * 256);
+        assert_eq!(
+            c.action_heads,
+            (32 * 1024 + 1024) + (1024 * 32 + 32) + 2 * (1024 * 1024 + 1024)
+        );
+    }
+
+    #[test]
+    fn tiny_has_a_few_million_parameters_and_checks() {
+        let t = ModelConfig::tiny();
+        t.check().expect("tiny is consistent");
+        ModelConfig::pi05().check().expect("pi05 is consistent");
+        let n = t.param_count().total();
+        assert!((1_000_000..10_000_000).contains(&n), "{n}");
+        let specs = t.param_specs();
+        let mut names: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
+        names.dedup();
+        assert_eq!(names.len(), specs.len(), "parameter names are unique");
+    }
+
+    #[test]
+    fn ablations_change_the_parameter_list() {
+        let mut t = ModelConfig::tiny();
+        t.quotient.ste = Ste::Standard;
+        assert!(!t
+            .param_specs()
+            .iter()
+            .any(|s| s.name == "quovla.quotient.alpha"));
+        t.quotient.enabled = false;
+        assert!(!t
+            .param_specs()
+            .iter()
+            .any(|s| s.name.starts_with("quovla.quotient.")));
+        let mut six = ModelConfig::tiny();
+        six.quotient.layers = 6;
+        assert!(six
+            .param_specs()
+            .iter()
+            .any(|s| s.name.starts_with("quovla.quotient.layers.5.")));
+        t.quotient.heads = 3;
+        t.quotient.enabled = true;
+        assert!(t.check().is_err());
+    }
+}

@@ -1,0 +1,641 @@
+//! The QuoVLA model: SigLIP + Gemma prefix, the quotient block, the shared action expert,
+//! both branches of the objective, and sampling.
+
+use candle_core::{DType, Device, Tensor, D};
+use serde::Serialize;
+
+use crate::config::{GemmaConfig, ModelConfig, ObjectiveConfig};
+use crate::error::{ModelError, Result};
+use crate::objective::{self, ObjectiveMetrics};
+use crate::ops;
+use crate::params::Params;
+use crate::quotient::{self, QuotientStats};
+use crate::tokenizer::Tokens;
+use crate::Rng;
+
+const VT: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
+const LM: &str = "paligemma_with_expert.paligemma.model.language_model";
+const EX: &str = "paligemma_with_expert.gemma_expert.model";
+
+/// What the prefix is computed from.
+#[derive(Debug, Clone)]
+pub struct PrefixInput {
+    /// Per camera, `[B, 3, S, S]` in [-1, 1], `S` the preset's image size.
+    pub images: Vec<Tensor>,
+    /// Per camera, per sample: whether the image is real (absent images are masked out).
+    pub image_masks: Vec<Vec<bool>>,
+    /// Per sample, the tokenized prompt (all the same length).
+    pub tokens: Vec<Tokens>,
+}
+
+/// The VLM's output for a batch.
+#[derive(Debug, Clone)]
+pub struct Prefix {
+    /// `H`, the final-layer hidden states after Gemma's final norm, `[B, M, d]`.
+    pub hidden: Tensor,
+    /// Per sample, per prefix token: real (not padding, not a missing image).
+    pub valid: Vec<Vec<bool>>,
+    /// Per sample, the RoPE position of each prefix token (`cumsum(valid) − 1`).
+    pub positions: Vec<Vec<i64>>,
+}
+
+impl Prefix {
+    fn key_mask(&self, extra: usize, device: &Device) -> Result<Tensor> {
+        let rows: Vec<Vec<Vec<bool>>> = self
+            .valid
+            .iter()
+            .map(|v| {
+                let mut row = v.clone();
+                row.extend(std::iter::repeat_n(true, extra));
+                vec![row]
+            })
+            .collect();
+        Ok(ops::additive_mask(&rows, device)?)
+    }
+
+    fn valid_column(&self, device: &Device) -> Result<Tensor> {
+        let b = self.valid.len();
+        let m = self.valid.first().map_or(0, Vec::len);
+        let v: Vec<f32> = self
+            .valid
+            .iter()
+            .flatten()
+            .map(|&x| f32::from(u8::from(x)))
+            .collect();
+        Ok(Tensor::from_vec(v, (b, m, 1), device)?)
+    }
+
+    /// Number of real tokens per sample.
+    pub fn lengths(&self) -> Vec<i64> {
+        self.valid
+            .iter()
+            .map(|v| v.iter().filter(|&&x| x).count() as i64)
+            .collect()
+    }
+}
+
+/// The expert's view of one prefix: per layer, the keys (with RoPE) and values projected
+/// from it by that layer's own projections.
+#[derive(Debug, Clone)]
+pub struct ExpertContext {
+    kv: Vec<(Tensor, Tensor)>,
+    mask: Tensor,
+    action_positions: Vec<Vec<i64>>,
+}
+
+/// A training batch as the model consumes it.
+#[derive(Debug, Clone)]
+pub struct TrainInput {
+    /// Images and prompts.
+    pub prefix: PrefixInput,
+    /// Normalized, padded action chunks `[B, T, D]`.
+    pub actions: Tensor,
+    /// How many leading action dims are real (the rest is padding and enters no loss term).
+    pub real_action_dims: usize,
+}
+
+/// Everything one training step measured.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct StepMetrics {
+    /// The objective's pieces.
+    #[serde(flatten)]
+    pub objective: ObjectiveMetrics,
+    /// The STE gate g.
+    pub gate: f32,
+    /// `‖Q_b(H_att) − H_att‖ / ‖H_att‖`.
+    pub quant_error: f32,
+}
+
+/// One training step's loss (on the graph) and numbers.
+#[derive(Debug, Clone)]
+pub struct StepOutput {
+    /// `L`.
+    pub loss: Tensor,
+    /// The numbers.
+    pub metrics: StepMetrics,
+}
+
+/// The two branches' outputs for one batch.
+#[derive(Debug, Clone)]
+pub struct Branches {
+    /// `v_q = G(x_τ, τ | H̃)`, on the graph, `[B, T, D]`.
+    pub v_q: Tensor,
+    /// `v_r = sg[G(x_τ, τ | H)]`, detached (absent when the raw branch is off).
+    pub v_r: Option<Tensor>,
+    /// The flow-matching target `u = ε − a`.
+    pub u: Tensor,
+    /// What the quotient block measured.
+    pub quotient: QuotientStats,
+}
+
+/// The flow-matching draws for one batch, made by the caller from its saved [`Rng`] so a
+/// resumed run repeats them exactly.
+#[derive(Debug, Clone)]
+pub struct FlowNoise {
+    /// `ε [B, T, D]`.
+    pub noise: Tensor,
+    /// `τ` per sample.
+    pub tau: Vec<f32>,
+}
+
+impl FlowNoise {
+    /// openpi's draws: `ε ~ N(0, I)`, `τ ~ Beta(1.5, 1)·0.999 + 0.001`.
+    pub fn draw(rng: &mut Rng, b: usize, t: usize, d: usize, device: &Device) -> Result<FlowNoise> {
+        let noise = Tensor::from_vec(rng.normal_vec(b * t * d, 1.0), (b, t, d), device)?;
+        let tau = (0..b)
+            .map(|_| (rng.beta_a1(1.5) * 0.999 + 0.001) as f32)
+            .collect();
+        Ok(FlowNoise { noise, tau })
+    }
+}
+
+/// The model: config and parameters.
+#[derive(Debug, Clone)]
+pub struct QuoVla {
+    config: ModelConfig,
+    params: Params,
+    device: Device,
+}
+
+impl QuoVla {
+    /// A freshly initialized model.
+    pub fn new(config: ModelConfig, seed: u64, device: &Device) -> Result<QuoVla> {
+        config.check().map_err(ModelError::Config)?;
+        let params = Params::init(&config.param_specs(), seed, device)?;
+        Ok(QuoVla {
+            config,
+            params,
+            device: device.clone(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    /// The device the parameters live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    fn p(&self, name: &str) -> Result<&Tensor> {
+        self.params.get(name)
+    }
+
+    fn lin(&self, x: &Tensor, prefix: &str, bias: bool) -> Result<Tensor> {
+        let w = self.p(&format!("{prefix}.weight"))?;
+        let b = if bias {
+            Some(self.p(&format!("{prefix}.bias"))?)
+        } else {
+            None
+        };
+        Ok(ops::linear(x, w, b)?)
+    }
+
+    /// SigLIP over `[N, 3, S, S]` images, then the projector: `[N, tokens, d]`.
+    pub fn embed_images(&self, images: &Tensor) -> Result<Tensor> {
+        let v = &self.config.vision;
+        let (n, c, h, w) = images.dims4()?;
+        if c != 3 || h != v.image_size || w != v.image_size {
+            return Err(ModelError::Input(format!(
+                "images are {c}×{h}×{w}, the model takes 3×{s}×{s}",
+                s = v.image_size
+            )));
+        }
+        let g = v.image_size / v.patch_size;
+        let p = v.patch_size;
+        let patches = images
+            .reshape((n, 3, g, p, g, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((n, g * g, 3 * p * p))?;
+        let kernel = self
+            .p(&format!("{VT}.embeddings.patch_embedding.weight"))?
+            .reshape((v.width, 3 * p * p))?;
+        let mut x = ops::linear(
+            &patches,
+            &kernel,
+            Some(self.p(&format!("{VT}.embeddings.patch_embedding.bias"))?),
+        )?;
+        x = x.broadcast_add(self.p(&format!("{VT}.embeddings.position_embedding.weight"))?)?;
+        let eps = self.config.ln_eps;
+        for i in 0..v.layers {
+            let l = format!("{VT}.encoder.layers.{i}");
+            let ln = |x: &Tensor, name: &str| -> Result<Tensor> {
+                Ok(ops::layer_norm(
+                    x,
+                    self.p(&format!("{l}.{name}.weight"))?,
+                    self.p(&format!("{l}.{name}.bias"))?,
+                    eps,
+                )?)
+            };
+            let h = ln(&x, "layer_norm1")?;
+            let q = ops::split_heads(
+                &self.lin(&h, &format!("{l}.self_attn.q_proj"), true)?,
+                v.heads,
+            )?;
+            let k = ops::split_heads(
+                &self.lin(&h, &format!("{l}.self_attn.k_proj"), true)?,
+                v.heads,
+            )?;
+            let vv = ops::split_heads(
+                &self.lin(&h, &format!("{l}.self_attn.v_proj"), true)?,
+                v.heads,
+            )?;
+            let a = ops::attention(&q, &k, &vv, None)?;
+            x = (x + self.lin(&a, &format!("{l}.self_attn.out_proj"), true)?)?;
+            let h = ln(&x, "layer_norm2")?;
+            let m = self.lin(
+                &ops::gelu_tanh(&self.lin(&h, &format!("{l}.mlp.fc1"), true)?)?,
+                &format!("{l}.mlp.fc2"),
+                true,
+            )?;
+            x = (x + m)?;
+        }
+        let x = ops::layer_norm(
+            &x,
+            self.p(&format!("{VT}.post_layernorm.weight"))?,
+            self.p(&format!("{VT}.post_layernorm.bias"))?,
+            eps,
+        )?;
+        self.lin(
+            &x,
+            "paligemma_with_expert.paligemma.model.multi_modal_projector.linear",
+            true,
+        )
+    }
+
+    /// Token embeddings × √d, `[B, L, d]`.
+    pub fn embed_tokens(&self, ids: &[Vec<u32>]) -> Result<Tensor> {
+        let b = ids.len();
+        let l = ids.first().map_or(0, Vec::len);
+        let flat: Vec<u32> = ids.iter().flatten().copied().collect();
+        if let Some(&bad) = flat.iter().find(|&&i| i as usize >= self.config.vocab) {
+            return Err(ModelError::Input(format!(
+                "token id {bad} outside the vocabulary of {}",
+                self.config.vocab
+            )));
+        }
+        let idx = Tensor::from_vec(flat, b * l, &self.device)?;
+        let table = self.p("paligemma_with_expert.paligemma.lm_head.weight")?;
+        let e = table
+            .index_select(&idx, 0)?
+            .reshape((b, l, self.config.vlm.width))?;
+        Ok((e * (self.config.vlm.width as f64).sqrt())?)
+    }
+
+    /// The VLM over `[images ; prompt]`, bidirectional over real tokens: `H`.
+    pub fn prefix(&self, input: &PrefixInput) -> Result<Prefix> {
+        let b = input.tokens.len();
+        if input.images.len() != input.image_masks.len() {
+            return Err(ModelError::Input("one image mask per camera".into()));
+        }
+        let mut parts = Vec::new();
+        let mut valid = vec![Vec::new(); b];
+        if !input.images.is_empty() {
+            let all = Tensor::cat(&input.images, 0)?;
+            let emb = self.embed_images(&all)?;
+            let n = self.config.vision.tokens();
+            for (c, mask) in input.image_masks.iter().enumerate() {
+                if mask.len() != b {
+                    return Err(ModelError::Input(format!(
+                        "camera {c}: {} masks for {b} samples",
+                        mask.len()
+                    )));
+                }
+                parts.push(emb.narrow(0, c * b, b)?);
+                for (s, &present) in mask.iter().enumerate() {
+                    valid[s].extend(std::iter::repeat_n(present, n));
+                }
+            }
+        }
+        let ids: Vec<Vec<u32>> = input.tokens.iter().map(|t| t.ids.clone()).collect();
+        if ids.iter().any(|r| r.len() != ids[0].len()) {
+            return Err(ModelError::Input(
+                "prompts of different token lengths".into(),
+            ));
+        }
+        parts.push(self.embed_tokens(&ids)?);
+        for (s, t) in input.tokens.iter().enumerate() {
+            valid[s].extend_from_slice(&t.mask);
+        }
+        let mut x = Tensor::cat(&parts, 1)?;
+        let positions: Vec<Vec<i64>> = valid
+            .iter()
+            .map(|v| {
+                let mut c = -1i64;
+                v.iter()
+                    .map(|&ok| {
+                        c += i64::from(ok);
+                        c.max(0)
+                    })
+                    .collect()
+            })
+            .collect();
+        let g = &self.config.vlm;
+        let (cos, sin) =
+            ops::rope_tables(&positions, g.head_dim, self.config.rope_theta, &self.device)?;
+        let prefix = Prefix {
+            hidden: Tensor::zeros(1, DType::F32, &self.device)?,
+            valid,
+            positions,
+        };
+        let mask = prefix.key_mask(0, &self.device)?;
+        for i in 0..g.layers {
+            x = self.vlm_layer(&x, &format!("{LM}.layers.{i}"), g, &cos, &sin, &mask)?;
+        }
+        let hidden = ops::gemma_rms_norm(
+            &x,
+            self.p(&format!("{LM}.norm.weight"))?,
+            self.config.rms_eps,
+        )?;
+        Ok(Prefix { hidden, ..prefix })
+    }
+
+    fn vlm_layer(
+        &self,
+        x: &Tensor,
+        l: &str,
+        g: &GemmaConfig,
+        cos: &Tensor,
+        sin: &Tensor,
+        mask: &Tensor,
+    ) -> Result<Tensor> {
+        let eps = self.config.rms_eps;
+        let h = ops::gemma_rms_norm(x, self.p(&format!("{l}.input_layernorm.weight"))?, eps)?;
+        let q = ops::apply_rope(
+            &ops::split_heads(
+                &self.lin(&h, &format!("{l}.self_attn.q_proj"), false)?,
+                g.heads,
+            )?,
+            cos,
+            sin,
+        )?;
+        let k = ops::apply_rope(
+            &ops::split_heads(
+                &self.lin(&h, &format!("{l}.self_attn.k_proj"), false)?,
+                g.kv_heads,
+            )?,
+            cos,
+            sin,
+        )?;
+        let v = ops::split_heads(
+            &self.lin(&h, &format!("{l}.self_attn.v_proj"), false)?,
+            g.kv_heads,
+        )?;
+        let a = ops::attention(&q, &k, &v, Some(mask))?;
+        let x = (x + self.lin(&a, &format!("{l}.self_attn.o_proj"), false)?)?;
+        let h = ops::gemma_rms_norm(
+            &x,
+            self.p(&format!("{l}.post_attention_layernorm.weight"))?,
+            eps,
+        )?;
+        Ok((&x + self.geglu(&h, l)?)?)
+    }
+
+    fn geglu(&self, h: &Tensor, l: &str) -> Result<Tensor> {
+        let gate = ops::gelu_tanh(&self.lin(h, &format!("{l}.mlp.gate_proj"), false)?)?;
+        let up = self.lin(h, &format!("{l}.mlp.up_proj"), false)?;
+        self.lin(&(gate * up)?, &format!("{l}.mlp.down_proj"), false)
+    }
+
+    /// The quotient block over `H`: `(H̃, stats)`. With the block disabled, `H̃ = H`.
+    pub fn quotient(&self, prefix: &Prefix) -> Result<(Tensor, QuotientStats)> {
+        let q = &self.config.quotient;
+        if !q.enabled {
+            return Ok((prefix.hidden.clone(), QuotientStats::default()));
+        }
+        let mask = prefix.key_mask(0, &self.device)?;
+        let valid = prefix.valid_column(&self.device)?;
+        quotient::quotient_block(
+            &self.params,
+            q,
+            &prefix.hidden,
+            &mask,
+            &valid,
+            self.config.ln_eps,
+        )
+    }
+
+    /// The gate g's current value (1 without the gated STE or the block).
+    pub fn gate_value(&self) -> Result<f32> {
+        if !self.config.quotient.enabled {
+            return Ok(1.0);
+        }
+        let g = quotient::gate(&self.params, &self.config.quotient)?;
+        Ok(ops::scalar(&g.reshape(())?)?)
+    }
+
+    /// Projects a prefix (`H̃` or `H`, `[B, M, d]`) into every expert layer's keys and
+    /// values. Computed once per prefix and reused for all denoising steps.
+    pub fn expert_context(&self, hidden: &Tensor, prefix: &Prefix) -> Result<ExpertContext> {
+        let e = &self.config.expert;
+        let (cos, sin) = ops::rope_tables(
+            &prefix.positions,
+            e.head_dim,
+            self.config.rope_theta,
+            &self.device,
+        )?;
+        let mut kv = Vec::with_capacity(e.layers);
+        for i in 0..e.layers {
+            let p = format!("quovla.expert_prefix.layers.{i}");
+            let k = ops::split_heads(
+                &self.lin(hidden, &format!("{p}.k_proj"), false)?,
+                e.kv_heads,
+            )?;
+            let k = ops::apply_rope(&k, &cos, &sin)?;
+            let v = ops::split_heads(
+                &self.lin(hidden, &format!("{p}.v_proj"), false)?,
+                e.kv_heads,
+            )?;
+            kv.push((k, v));
+        }
+        let t = self.config.horizon;
+        let action_positions = prefix
+            .lengths()
+            .iter()
+            .map(|&n| (0..t as i64).map(|s| n + s).collect())
+            .collect();
+        Ok(ExpertContext {
+            kv,
+            mask: prefix.key_mask(t, &self.device)?,
+            action_positions,
+        })
+    }
+
+    /// The time conditioning `swish(W2 swish(W1 posemb(τ)))`, `[B, width]`.
+    fn time_cond(&self, tau: &[f32]) -> Result<Tensor> {
+        let w = self.config.expert.width;
+        let pe = ops::posemb_sincos(tau, w, 4e-3, 4.0, &self.device)?;
+        let h = ops::swish(&self.lin(&pe, "time_mlp_in", true)?)?;
+        Ok(ops::swish(&self.lin(&h, "time_mlp_out", true)?)?)
+    }
+
+    /// adaRMS: `rmsnorm(x)·(1 + scale) + shift` and the residual gate, from `cond [B, w]`.
+    fn ada_rms(&self, x: &Tensor, cond: &Tensor, name: &str) -> Result<(Tensor, Tensor)> {
+        let w = self.config.expert.width;
+        let m = self
+            .lin(cond, &format!("{name}.dense"), true)?
+            .unsqueeze(1)?; // [B, 1, 3w]
+        let scale = m.narrow(D::Minus1, 0, w)?;
+        let shift = m.narrow(D::Minus1, w, w)?;
+        let gate = m.narrow(D::Minus1, 2 * w, w)?;
+        let y = ops::rms_normalize(x, self.config.rms_eps)?
+            .broadcast_mul(&(scale + 1.0)?)?
+            .broadcast_add(&shift)?;
+        Ok((y, gate))
+    }
+
+    /// The action expert: velocity `v [B, T, D]` for noisy actions `x_τ [B, T, D]` at times τ.
+    pub fn velocity(&self, ctx: &ExpertContext, x_t: &Tensor, tau: &[f32]) -> Result<Tensor> {
+        let e = &self.config.expert;
+        let cond = self.time_cond(tau)?;
+        let mut x = self.lin(x_t, "action_in_proj", true)?;
+        let (cos, sin) = ops::rope_tables(
+            &ctx.action_positions,
+            e.head_dim,
+            self.config.rope_theta,
+            &self.device,
+        )?;
+        for (i, (pk, pv)) in ctx.kv.iter().enumerate() {
+            let l = format!("{EX}.layers.{i}");
+            let (h, gate) = self.ada_rms(&x, &cond, &format!("{l}.input_layernorm"))?;
+            let q = ops::apply_rope(
+                &ops::split_heads(
+                    &self.lin(&h, &format!("{l}.self_attn.q_proj"), false)?,
+                    e.heads,
+                )?,
+                &cos,
+                &sin,
+            )?;
+            let k = ops::apply_rope(
+                &ops::split_heads(
+                    &self.lin(&h, &format!("{l}.self_attn.k_proj"), false)?,
+                    e.kv_heads,
+                )?,
+                &cos,
+                &sin,
+            )?;
+            let v = ops::split_heads(
+                &self.lin(&h, &format!("{l}.self_attn.v_proj"), false)?,
+                e.kv_heads,
+            )?;
+            let keys = Tensor::cat(&[pk, &k], 2)?;
+            let values = Tensor::cat(&[pv, &v], 2)?;
+            let a = ops::attention(&q, &keys, &values, Some(&ctx.mask))?;
+            let a = self.lin(&a, &format!("{l}.self_attn.o_proj"), false)?;
+            x = (x + a.broadcast_mul(&gate)?)?;
+            let (h, gate) = self.ada_rms(&x, &cond, &format!("{l}.post_attention_layernorm"))?;
+            x = (&x + self.geglu(&h, &l)?.broadcast_mul(&gate)?)?;
+        }
+        let (y, _) = self.ada_rms(&x, &cond, &format!("{EX}.norm"))?;
+        self.lin(&y, "action_out_proj", true)
+    }
+
+    /// The training objective for one batch (DESIGN §6): `v_q` from `H̃` on the graph, `v_r`
+    /// from `sg(H)` detached, flow matching plus the relative temporal-complexity hinge.
+    pub fn loss(
+        &self,
+        input: &TrainInput,
+        flow: &FlowNoise,
+        objective: &ObjectiveConfig,
+    ) -> Result<StepOutput> {
+        let a = &input.actions;
+        let (b, t, d) = a.dims3()?;
+        if t != self.config.horizon || d != self.config.action_dim || flow.tau.len() != b {
+            return Err(ModelError::Input(format!(
+                "actions {:?} (model: horizon {}, action dim {}), {} τ",
+                a.dims(),
+                self.config.horizon,
+                self.config.action_dim,
+                flow.tau.len()
+            )));
+        }
+        let raw_branch = self.config.quotient.enabled && objective.dual_branch;
+        let br = self.branches(input, flow, raw_branch)?;
+        let real = input.real_action_dims;
+        let v_r_real = br
+            .v_r
+            .as_ref()
+            .map(|v| objective::real_dims(v, real))
+            .transpose()?;
+        let out = objective::objective(
+            &objective::real_dims(&br.v_q, real)?,
+            v_r_real.as_ref(),
+            &objective::real_dims(&br.u, real)?,
+            &ObjectiveConfig {
+                dual_branch: raw_branch,
+                ..objective.clone()
+            },
+        )?;
+        Ok(StepOutput {
+            loss: out.loss,
+            metrics: StepMetrics {
+                objective: out.metrics,
+                gate: self.gate_value()?,
+                quant_error: br.quotient.relative_error,
+            },
+        })
+    }
+
+    /// Both branches' velocities for a batch (what [`QuoVla::loss`] feeds the objective).
+    pub fn branches(
+        &self,
+        input: &TrainInput,
+        flow: &FlowNoise,
+        raw_branch: bool,
+    ) -> Result<Branches> {
+        let a = &input.actions;
+        let b = a.dim(0)?;
+        let tau = Tensor::from_slice(&flow.tau, (b, 1, 1), &self.device)?;
+        let x_t = (flow.noise.broadcast_mul(&tau)? + a.broadcast_mul(&(tau.neg()? + 1.0)?)?)?;
+        let u = (&flow.noise - a)?;
+        let prefix = self.prefix(&input.prefix)?;
+        let (h_tilde, quotient) = self.quotient(&prefix)?;
+        let ctx_q = self.expert_context(&h_tilde, &prefix)?;
+        let v_q = self.velocity(&ctx_q, &x_t, &flow.tau)?;
+        let v_r = if raw_branch {
+            // sg[G(x_τ, τ | H)]: the prefix detached on the way in and the output on the way
+            // out, so neither the VLM nor the expert receives gradient through this branch.
+            let ctx_r = self.expert_context(&prefix.hidden.detach(), &prefix)?;
+            Some(self.velocity(&ctx_r, &x_t, &flow.tau)?.detach())
+        } else {
+            None
+        };
+        Ok(Branches {
+            v_q,
+            v_r,
+            u,
+            quotient,
+        })
+    }
+
+    /// π0.5 sampling: the prefix (and the expert's view of it) computed once, then `steps`
+    /// Euler steps from τ = 1 (pure noise) to τ = 0. Returns normalized, padded actions
+    /// `[B, T, D]`; un-normalizing is the caller's (it holds the norm stats).
+    pub fn sample_actions(
+        &self,
+        input: &PrefixInput,
+        noise: &Tensor,
+        steps: usize,
+    ) -> Result<Tensor> {
+        let prefix = self.prefix(input)?;
+        let (h_tilde, _) = self.quotient(&prefix)?;
+        let ctx = self.expert_context(&h_tilde.detach(), &prefix)?;
+        let b = noise.dim(0)?;
+        let dt = -1.0 / steps.max(1) as f64;
+        let mut x = noise.clone();
+        for s in 0..steps.max(1) {
+            let tau = 1.0 + s as f64 * dt;
+            let v = self.velocity(&ctx, &x, &vec![tau as f32; b])?.detach();
+            x = (x + (v * dt)?)?.detach();
+        }
+        Ok(x)
+    }
+}

@@ -1,0 +1,342 @@
+//! The building blocks every layer is made of, written only with candle ops that have a
+//! backward pass.
+//!
+//! candle-nn's fused `softmax_last_dim`, `rms_norm`, `layer_norm`, `rope` and `sdpa` kernels
+//! have no backward implementation and silently return no gradient for their inputs; a
+//! model built on them trains only the layers after the last fused op. Everything here is
+//! composed of elementwise ops, reductions and matmuls instead.
+
+use candle_core::{DType, Device, Result, Tensor, D};
+
+/// `x · Wᵀ + b` for `x [.., in]`, `w [out, in]` (PyTorch's layout), `b [out]`.
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let y = x.broadcast_matmul(&w.t()?)?;
+    match b {
+        Some(b) => y.broadcast_add(b),
+        None => Ok(y),
+    }
+}
+
+/// Softmax over the last axis. The max is subtracted for stability and detached: the
+/// softmax is invariant to it, so its gradient contribution is exactly zero anyway.
+pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
+    let max = x.max_keepdim(D::Minus1)?.detach();
+    let e = x.broadcast_sub(&max)?.exp()?;
+    let sum = e.sum_keepdim(D::Minus1)?;
+    e.broadcast_div(&sum)
+}
+
+/// `x / sqrt(mean(x²) + eps)` over the last axis.
+pub fn rms_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
+    let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+    x.broadcast_div(&(ms + eps)?.sqrt()?)
+}
+
+/// Gemma's RMSNorm: `rms_normalize(x) · (1 + w)`.
+pub fn gemma_rms_norm(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
+    rms_normalize(x, eps)?.broadcast_mul(&(w + 1.0)?)
+}
+
+/// LayerNorm over the last axis with gain and bias (population variance, as PyTorch).
+pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let centred = x.broadcast_sub(&mean)?;
+    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+    centred
+        .broadcast_div(&(var + eps)?.sqrt()?)?
+        .broadcast_mul(w)?
+        .broadcast_add(b)
+}
+
+/// The tanh approximation of GELU (`gelu_pytorch_tanh`), as Gemma and SigLIP use.
+pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    x.gelu()
+}
+
+/// `x · σ(x)`.
+pub fn swish(x: &Tensor) -> Result<Tensor> {
+    x.silu()
+}
+
+/// `σ(x) = 1 / (1 + e^(−x))`.
+pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
+    (x.neg()?.exp()? + 1.0)?.recip()
+}
+
+/// Rotary embedding tables for integer positions `[B, L]`: `(cos, sin)`, each `[B, 1, L,
+/// head_dim]`, in the half-split layout of Hugging Face's Gemma (`rotate_half`).
+pub fn rope_tables(
+    positions: &[Vec<i64>],
+    head_dim: usize,
+    theta: f64,
+    device: &Device,
+) -> Result<(Tensor, Tensor)> {
+    let half = head_dim / 2;
+    let b = positions.len();
+    let l = positions.first().map_or(0, Vec::len);
+    let mut cos = Vec::with_capacity(b * l * head_dim);
+    let mut sin = Vec::with_capacity(b * l * head_dim);
+    let inv: Vec<f64> = (0..half)
+        .map(|i| 1.0 / theta.powf(2.0 * i as f64 / head_dim as f64))
+        .collect();
+    for row in positions {
+        for &p in row {
+            for rep in 0..2 {
+                let _ = rep;
+                for f in &inv {
+                    let a = p as f64 * f;
+                    cos.push(a.cos() as f32);
+                    sin.push(a.sin() as f32);
+                }
+            }
+        }
+    }
+    let shape = (b, 1, l, head_dim);
+    Ok((
+        Tensor::from_vec(cos, shape, device)?,
+        Tensor::from_vec(sin, shape, device)?,
+    ))
+}
+
+/// Applies rotary embeddings to `x [B, H, L, head_dim]`: `x·cos + rotate_half(x)·sin`.
+pub fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    let hd = x.dim(D::Minus1)?;
+    let half = hd / 2;
+    let x1 = x.narrow(D::Minus1, 0, half)?;
+    let x2 = x.narrow(D::Minus1, half, hd - half)?;
+    let rotated = Tensor::cat(&[&x2.neg()?, &x1], D::Minus1)?;
+    x.broadcast_mul(cos)? + rotated.broadcast_mul(sin)?
+}
+
+/// An additive attention mask `[B, 1, Lq, Lk]` from a boolean "may attend" table
+/// (`allowed[b][q][k]`): 0 where allowed, a large negative number elsewhere.
+pub fn additive_mask(allowed: &[Vec<Vec<bool>>], device: &Device) -> Result<Tensor> {
+    let b = allowed.len();
+    let lq = allowed.first().map_or(0, Vec::len);
+    let lk = allowed.first().and_then(|a| a.first()).map_or(0, Vec::len);
+    let mut v = Vec::with_capacity(b * lq * lk);
+    for per_b in allowed {
+        for per_q in per_b {
+            v.extend(per_q.iter().map(|&ok| if ok { 0f32 } else { MASKED }));
+        }
+    }
+    Tensor::from_vec(v, (b, 1, lq, lk), device)
+}
+
+/// The additive value of a masked attention logit: large enough that `exp` gives exactly
+/// zero after the max is subtracted, small enough to stay finite in f32 sums.
+pub const MASKED: f32 = -1e9;
+
+/// Multi-head attention on already-projected tensors: `q [B, Hq, Lq, hd]`, `k`, `v`
+/// `[B, Hkv, Lk, hd]` with `Hq` a multiple of `Hkv` (grouped-query attention), `mask`
+/// additive `[B, 1, Lq, Lk]`. Returns `[B, Lq, Hq·hd]`.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+    let (b, hq, lq, hd) = q.dims4()?;
+    let hkv = k.dim(1)?;
+    let lk = k.dim(2)?;
+    let group = hq / hkv;
+    // [B, Hkv, group·Lq, hd]: the query heads that share a KV head stacked along the
+    // sequence, so one batched matmul serves them all without copying K and V.
+    let qg = q.reshape((b, hkv, group * lq, hd))?;
+    let scale = 1.0 / (hd as f64).sqrt();
+    let logits = (qg.matmul(&k.t()?)? * scale)?; // [B, Hkv, group·Lq, Lk]
+    let logits = match mask {
+        Some(m) => logits
+            .reshape((b, hkv, group, lq, lk))?
+            .broadcast_add(&m.unsqueeze(1)?)?
+            .reshape((b, hkv, group * lq, lk))?,
+        None => logits,
+    };
+    let probs = softmax_last(&logits)?;
+    let out = probs.matmul(v)?; // [B, Hkv, group·Lq, hd]
+    out.reshape((b, hq, lq, hd))?
+        .transpose(1, 2)?
+        .reshape((b, lq, hq * hd))
+}
+
+/// Splits `x [B, L, H·hd]` into heads `[B, H, L, hd]`.
+pub fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, l, w) = x.dims3()?;
+    x.reshape((b, l, heads, w / heads))?
+        .transpose(1, 2)?
+        .contiguous()
+}
+
+/// The sinusoidal embedding of flow-matching times `τ [B]` into `[B, dim]`, openpi's
+/// `posemb_sincos`: periods spaced geometrically from `min_period` to `max_period`,
+/// `[sin ; cos]`.
+pub fn posemb_sincos(
+    tau: &[f32],
+    dim: usize,
+    min_period: f64,
+    max_period: f64,
+    device: &Device,
+) -> Result<Tensor> {
+    let half = dim / 2;
+    let mut v = Vec::with_capacity(tau.len() * dim);
+    for &t in tau {
+        let mut sin = Vec::with_capacity(half);
+        let mut cos = Vec::with_capacity(half);
+        for i in 0..half {
+            let fraction = if half > 1 {
+                i as f64 / (half - 1) as f64
+            } else {
+                0.0
+            };
+            let period = min_period * (max_period / min_period).powf(fraction);
+            let x = f64::from(t) * std::f64::consts::TAU / period;
+            sin.push(x.sin() as f32);
+            cos.push(x.cos() as f32);
+        }
+        v.extend(sin);
+        v.extend(cos);
+    }
+    Tensor::from_vec(v, (tau.len(), dim), device)
+}
+
+/// A scalar f32 tensor's value.
+pub fn scalar(t: &Tensor) -> Result<f32> {
+    t.to_dtype(DType::F32)?.to_scalar::<f32>()
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use candle_core::Var;
+
+    fn close(a: &[f32], b: &[f32], tol: f32) {
+        assert_eq!(a.len(), b.len());
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!((x - y).abs() <= tol, "[{i}] {x} vs {y}");
+        }
+    }
+
+    #[test]
+    fn softmax_and_norms_match_hand_values() {
+        let d = Device::Cpu;
+        let x = Tensor::new(&[[1f32, 2.0, 3.0], [0.0, 0.0, 0.0]], &d).unwrap();
+        let s = softmax_last(&x).unwrap().to_vec2::<f32>().unwrap();
+        let e: Vec<f32> = [1f32, 2.0, 3.0].iter().map(|v| v.exp()).collect();
+        let z: f32 = e.iter().sum();
+        close(&s[0], &[e[0] / z, e[1] / z, e[2] / z], 1e-6);
+        close(&s[1], &[1.0 / 3.0; 3], 1e-6);
+
+        let w = Tensor::new(&[0.5f32, 0.0, -0.5], &d).unwrap();
+        let r = gemma_rms_norm(&x, &w, 1e-6)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        let rms = ((1.0f32 + 4.0 + 9.0) / 3.0 + 1e-6).sqrt();
+        close(&r[0], &[1.5 / rms, 2.0 / rms, 0.5 * 3.0 / rms], 1e-5);
+
+        let b = Tensor::new(&[0.1f32, 0.2, 0.3], &d).unwrap();
+        let g = Tensor::new(&[1f32, 2.0, 3.0], &d).unwrap();
+        let ln = layer_norm(&x, &g, &b, 1e-5)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        let sd = (2.0f32 / 3.0 + 1e-5).sqrt();
+        close(&ln[0], &[0.1 - 1.0 / sd, 0.2, 0.3 + 3.0 / sd], 1e-5);
+        close(&ln[1], &[0.1, 0.2, 0.3], 1e-6);
+    }
+
+    #[test]
+    fn every_op_passes_gradient() {
+        // Gradients of softmax, norms, rope and attention w.r.t. their inputs are non-zero
+        // and match central finite differences.
+        let d = Device::Cpu;
+        let mut rng = crate::Rng::new(3);
+        let x = Var::from_vec(rng.normal_vec(2 * 3 * 4 * 8, 1.0), (2, 3, 4, 8), &d).unwrap();
+        let w = Var::from_vec(rng.normal_vec(8, 0.3), 8, &d).unwrap();
+        let (cos, sin) =
+            rope_tables(&[vec![0, 1, 2, 3], vec![5, 6, 7, 8]], 8, 10_000.0, &d).unwrap();
+        let f = |x: &Tensor, w: &Tensor| -> Tensor {
+            let n = gemma_rms_norm(x, w, 1e-6).unwrap();
+            let r = apply_rope(&n, &cos, &sin).unwrap();
+            let k = r.narrow(1, 0, 1).unwrap();
+            let o = attention(&r, &k, &k, None).unwrap();
+            let wts = Tensor::arange(0f32, o.elem_count() as f32, &d)
+                .unwrap()
+                .reshape(o.shape())
+                .unwrap();
+            let l = layer_norm(
+                &o,
+                &Tensor::ones(24, DType::F32, &d).unwrap(),
+                &Tensor::zeros(24, DType::F32, &d).unwrap(),
+                1e-5,
+            )
+            .unwrap();
+            (l * wts.sin().unwrap()).unwrap().sum_all().unwrap()
+        };
+        let loss = f(x.as_tensor(), w.as_tensor());
+        let grads = loss.backward().unwrap();
+        let gx = grads
+            .get(x.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let gw = grads.get(w.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        assert!(gx.iter().any(|v| v.abs() > 1e-4));
+        assert!(gw.iter().all(|v| v.abs() > 1e-6));
+        // Finite differences in f64 would be nicer; f32 with a coarse step is enough to
+        // catch a missing or wrong backward.
+        let xv = x
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        for &i in &[0usize, 17, 95, 150] {
+            let h = 1e-2f32;
+            let mut plus = xv.clone();
+            plus[i] += h;
+            let mut minus = xv.clone();
+            minus[i] -= h;
+            let tp = Tensor::from_vec(plus, (2, 3, 4, 8), &d).unwrap();
+            let tm = Tensor::from_vec(minus, (2, 3, 4, 8), &d).unwrap();
+            let fd = (scalar(&f(&tp, w.as_tensor())).unwrap()
+                - scalar(&f(&tm, w.as_tensor())).unwrap())
+                / (2.0 * h);
+            assert!(
+                (fd - gx[i]).abs() <= 0.05 * fd.abs().max(1.0),
+                "x[{i}]: fd {fd} vs {}",
+                gx[i]
+            );
+        }
+    }
+
+    #[test]
+    fn grouped_attention_equals_repeated_kv() {
+        let d = Device::Cpu;
+        let mut rng = crate::Rng::new(4);
+        let q = Tensor::from_vec(rng.normal_vec(4 * 3 * 8, 1.0), (1, 4, 3, 8), &d).unwrap();
+        let k = Tensor::from_vec(rng.normal_vec(2 * 5 * 8, 1.0), (1, 2, 5, 8), &d).unwrap();
+        let v = Tensor::from_vec(rng.normal_vec(2 * 5 * 8, 1.0), (1, 2, 5, 8), &d).unwrap();
+        let allowed = vec![vec![vec![true, true, false, true, true]; 3]];
+        let mask = additive_mask(&allowed, &d).unwrap();
+        let grouped = attention(&q, &k, &v, Some(&mask)).unwrap();
+        // Reference: each query head h uses kv head h / 2, computed head by head.
+        let mut outs = Vec::new();
+        for h in 0..4 {
+            let qh = q.narrow(1, h, 1).unwrap();
+            let kh = k.narrow(1, h / 2, 1).unwrap();
+            let vh = v.narrow(1, h / 2, 1).unwrap();
+            let logits = (qh.matmul(&kh.t().unwrap()).unwrap() / (8f64).sqrt()).unwrap();
+            let logits = logits.broadcast_add(&mask).unwrap();
+            let p = softmax_last(&logits).unwrap();
+            outs.push(p.matmul(&vh).unwrap());
+        }
+        let reference = Tensor::cat(&outs, 1)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((1, 3, 32))
+            .unwrap();
+        let a = grouped.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let b = reference.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        close(&a, &b, 1e-5);
+    }
+}

@@ -1,0 +1,316 @@
+//! Gradients reach every parameter, never through the raw branch, and every ablation of the
+//! paper's Table 5 is a switch that changes what it should.
+#![allow(clippy::unwrap_used)]
+
+use candle_core::{DType, Device, Tensor};
+use quovla_model::config::{Init, ModelConfig, Ste};
+use quovla_model::params::fresh;
+use quovla_model::{
+    FlowNoise, ObjectiveConfig, PrefixInput, PromptFormat, QuoVla, Rng, Tokenizer, TrainInput,
+};
+
+/// A batch with two cameras (the second camera missing for sample 1) and byte prompts.
+fn batch(model: &QuoVla, b: usize, seed: u64) -> (TrainInput, FlowNoise) {
+    let c = model.config();
+    let d = Device::Cpu;
+    let s = c.vision.image_size;
+    let mut rng = Rng::new(seed);
+    let img = |rng: &mut Rng| {
+        Tensor::from_vec(rng.normal_vec(b * 3 * s * s, 0.5), (b, 3, s, s), &d)
+            .unwrap()
+            .clamp(-1.0, 1.0)
+            .unwrap()
+    };
+    let images = vec![img(&mut rng), img(&mut rng)];
+    let image_masks = vec![vec![true; b], (0..b).map(|i| i != 1).collect()];
+    let tok = Tokenizer::Bytes;
+    let tokens = (0..b)
+        .map(|i| {
+            tok.encode(
+                &format!("move to the block {i}"),
+                None,
+                PromptFormat::Plain,
+                c.max_token_len.min(24),
+            )
+            .unwrap()
+        })
+        .map(|mut t| {
+            for id in &mut t.ids {
+                *id %= c.vocab as u32;
+            }
+            t
+        })
+        .collect();
+    let actions = Tensor::from_vec(
+        rng.normal_vec(b * c.horizon * c.action_dim, 0.5),
+        (b, c.horizon, c.action_dim),
+        &d,
+    )
+    .unwrap();
+    let flow = FlowNoise::draw(&mut rng, b, c.horizon, c.action_dim, &d).unwrap();
+    (
+        TrainInput {
+            prefix: PrefixInput {
+                images,
+                image_masks,
+                tokens,
+            },
+            actions,
+            real_action_dims: 7,
+        },
+        flow,
+    )
+}
+
+/// A fresh model whose zero-initialized modulation and norm weights are moved off zero (a
+/// "trained" state): at openpi's initialization the adaRMS gates are 0, so the expert's
+/// attention and MLP weights get no gradient on the first step by design.
+fn perturbed(config: ModelConfig) -> QuoVla {
+    let model = QuoVla::new(config.clone(), 11, &Device::Cpu).unwrap();
+    for spec in config.param_specs() {
+        if matches!(spec.init, Init::Zeros | Init::Ones | Init::Constant(_))
+            && spec.name != "quovla.quotient.alpha"
+        {
+            let mut s = spec.clone();
+            s.init = Init::Normal(0.05);
+            let noise = fresh(&s, 99, &Device::Cpu).unwrap();
+            let base = model.params().get(&spec.name).unwrap().detach();
+            model
+                .params()
+                .set(&spec.name, &(base + noise).unwrap(), "test")
+                .unwrap();
+        }
+    }
+    model
+}
+
+fn assert_every_parameter_learns(model: &QuoVla, objective: &ObjectiveConfig) {
+    let (input, flow) = batch(model, 2, 3);
+    let out = model.loss(&input, &flow, objective).unwrap();
+    assert!(out.metrics.objective.loss.is_finite());
+    let grads = out.loss.backward().unwrap();
+    let mut dead = Vec::new();
+    for (name, var) in model.params().vars() {
+        match grads.get(var.as_tensor()) {
+            None => dead.push(format!("{name}: no gradient")),
+            Some(g) => {
+                let v = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                if v.iter().any(|x| !x.is_finite()) {
+                    dead.push(format!("{name}: non-finite gradient"));
+                } else if v.iter().all(|&x| x == 0.0) {
+                    dead.push(format!("{name}: zero gradient"));
+                }
+            }
+        }
+    }
+    assert!(
+        dead.is_empty(),
+        "{} parameters do not learn:\n{}",
+        dead.len(),
+        dead.join("\n")
+    );
+}
+
+#[test]
+fn every_tiny_parameter_receives_a_finite_nonzero_gradient() {
+    assert_every_parameter_learns(&perturbed(ModelConfig::tiny()), &ObjectiveConfig::default());
+}
+
+#[test]
+fn every_pi05_shaped_parameter_receives_a_finite_nonzero_gradient() {
+    // The pi05 preset's widths, heads and head dims, one layer of each stack, a small
+    // vocabulary and small images so the test runs in seconds on a CPU: every kind of
+    // parameter pi05 has, with its real shape apart from layer count, vocabulary and the
+    // position table.
+    let mut c = ModelConfig::pi05();
+    c.vision.layers = 1;
+    c.vision.image_size = 28;
+    c.vlm.layers = 1;
+    c.expert.layers = 1;
+    c.vocab = 300;
+    c.max_token_len = 16;
+    c.horizon = 10;
+    assert_every_parameter_learns(&perturbed(c), &ObjectiveConfig::default());
+}
+
+#[test]
+fn every_parameter_learns_under_each_ablation() {
+    let mut standard = ModelConfig::tiny();
+    standard.quotient.ste = Ste::Standard;
+    let mut two = ModelConfig::tiny();
+    two.quotient.layers = 2;
+    two.quotient.bits = 4;
+    let mut none = ModelConfig::tiny();
+    none.quotient.enabled = false;
+    for c in [standard, two, none] {
+        assert_every_parameter_learns(&perturbed(c), &ObjectiveConfig::default());
+    }
+    let no_dual = ObjectiveConfig {
+        dual_branch: false,
+        ..Default::default()
+    };
+    assert_every_parameter_learns(&perturbed(ModelConfig::tiny()), &no_dual);
+}
+
+#[test]
+fn the_raw_branch_is_a_constant_reference() {
+    let model = perturbed(ModelConfig::tiny());
+    let (input, flow) = batch(&model, 2, 5);
+    let br = model.branches(&input, &flow, true).unwrap();
+    let v_r = br.v_r.clone().unwrap();
+    assert!(!v_r.track_op(), "v_r carries no graph");
+    assert!(br.v_q.track_op());
+    // The loss through the model equals the objective with v_r replaced by a plain tensor
+    // of the same values, and so do all gradients: nothing flows through the raw branch.
+    let cfg = ObjectiveConfig {
+        lambda_tc: 5.0,
+        ..Default::default()
+    };
+    let out = model.loss(&input, &flow, &cfg).unwrap();
+    assert!(out.metrics.objective.c_r.is_some());
+    let constant = Tensor::from_vec(
+        v_r.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        v_r.dims(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let real = |t: &Tensor| t.narrow(2, 0, 7).unwrap();
+    let manual = quovla_model::objective::objective(
+        &real(&br.v_q),
+        Some(&real(&constant)),
+        &real(&br.u),
+        &cfg,
+    )
+    .unwrap();
+    assert_eq!(out.metrics.objective.loss, manual.metrics.loss);
+    let g1 = out.loss.backward().unwrap();
+    let g2 = manual.loss.backward().unwrap();
+    for (name, var) in model.params().vars() {
+        let a = g1
+            .get(var.as_tensor())
+            .map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        let b = g2
+            .get(var.as_tensor())
+            .map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        assert_eq!(a, b, "{name}");
+    }
+}
+
+#[test]
+fn switches_do_what_table_5_says() {
+    // No quantization: H̃ = H, no raw branch, L = L_q.
+    let mut c = ModelConfig::tiny();
+    c.quotient.enabled = false;
+    let model = QuoVla::new(c, 1, &Device::Cpu).unwrap();
+    let (input, flow) = batch(&model, 2, 1);
+    let m = model
+        .loss(&input, &flow, &ObjectiveConfig::default())
+        .unwrap()
+        .metrics;
+    assert_eq!(m.objective.c_r, None);
+    assert_eq!(m.objective.loss, m.objective.l_q);
+    assert_eq!(m.gate, 1.0);
+    assert_eq!(m.quant_error, 0.0);
+    // Standard STE: g ≡ 1.
+    let mut c = ModelConfig::tiny();
+    c.quotient.ste = Ste::Standard;
+    assert_eq!(
+        QuoVla::new(c, 1, &Device::Cpu)
+            .unwrap()
+            .gate_value()
+            .unwrap(),
+        1.0
+    );
+    // Gated: g = g_min + (1 − g_min) σ(0) = 0.55 at α = 0, g_min = 0.1.
+    let model = QuoVla::new(ModelConfig::tiny(), 1, &Device::Cpu).unwrap();
+    assert!((model.gate_value().unwrap() - 0.55).abs() < 1e-6);
+    // No constraint: λ_tc = 0 gives L = L_q although the raw branch runs.
+    let (input, flow) = batch(&model, 2, 1);
+    let m = model
+        .loss(
+            &input,
+            &flow,
+            &ObjectiveConfig {
+                lambda_tc: 0.0,
+                ..Default::default()
+            },
+        )
+        .unwrap()
+        .metrics;
+    assert!(m.objective.c_r.is_some());
+    assert_eq!(m.objective.loss, m.objective.l_q);
+    // Fewer bits quantize more coarsely.
+    let mut errors = Vec::new();
+    for bits in [4, 8, 16] {
+        let mut c = ModelConfig::tiny();
+        c.quotient.bits = bits;
+        let model = QuoVla::new(c, 1, &Device::Cpu).unwrap();
+        let (input, flow) = batch(&model, 2, 1);
+        errors.push(
+            model
+                .loss(&input, &flow, &ObjectiveConfig::default())
+                .unwrap()
+                .metrics
+                .quant_error,
+        );
+    }
+    assert!(
+        errors[0] > errors[1] && errors[1] > errors[2] && errors[2] > 0.0,
+        "{errors:?}"
+    );
+}
+
+#[test]
+fn sampling_is_deterministic_and_shaped() {
+    let model = perturbed(ModelConfig::tiny());
+    let (input, _) = batch(&model, 2, 8);
+    let c = model.config();
+    let noise = Tensor::from_vec(
+        Rng::new(4).normal_vec(2 * c.horizon * c.action_dim, 1.0),
+        (2, c.horizon, c.action_dim),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let a = model.sample_actions(&input.prefix, &noise, 10).unwrap();
+    let b = model.sample_actions(&input.prefix, &noise, 10).unwrap();
+    assert_eq!(a.dims(), &[2, c.horizon, c.action_dim]);
+    assert!(!a.track_op());
+    let (va, vb) = (
+        a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+    );
+    assert_eq!(va, vb);
+    assert!(va.iter().all(|x| x.is_finite()));
+    assert_ne!(va, noise.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+}
+
+#[test]
+fn gradient_descent_on_one_batch_lowers_the_loss() {
+    let model = QuoVla::new(ModelConfig::tiny(), 2, &Device::Cpu).unwrap();
+    let (input, flow) = batch(&model, 2, 6);
+    let cfg = ObjectiveConfig::default();
+    let first = model
+        .loss(&input, &flow, &cfg)
+        .unwrap()
+        .metrics
+        .objective
+        .l_q;
+    for _ in 0..15 {
+        let out = model.loss(&input, &flow, &cfg).unwrap();
+        let grads = out.loss.backward().unwrap();
+        for (_, var) in model.params().vars() {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                var.set(&(var.as_tensor() - (g * 0.02).unwrap()).unwrap())
+                    .unwrap();
+            }
+        }
+    }
+    let last = model
+        .loss(&input, &flow, &cfg)
+        .unwrap()
+        .metrics
+        .objective
+        .l_q;
+    assert!(last < 0.8 * first, "L_q {first} → {last}");
+    let _ = DType::F32;
+}
