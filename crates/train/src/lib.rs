@@ -1,0 +1,25 @@
+//! Training infrastructure for QuoVLA (DESIGN §7), everything around the model and its
+//! objective that a training run needs:
+//!
+//! - [`config`]: the train config (`TrainConfig`, TOML; `schemas/train.schema.json`);
+//! - [`schedule`]: openpi's linear-warmup + cosine-decay learning rate;
+//! - [`adamw`]: AdamW over named candle `Var`s whose state can be saved and resumed bit for
+//!   bit (candle-nn keeps its moments private), with global-norm clipping and a weight-decay
+//!   mask by parameter name;
+//! - [`loader`]: batches from a chunk dataset (docs/chunk-dataset.md): deterministic shuffle
+//!   by (seed, epoch), memory-bounded row-group reads, parallel image decode, openpi's
+//!   `resize_with_pad` and augmentation, a prefetch thread, resumable position;
+//! - [`checkpoint`]: atomic checkpoint folders with `latest` resolution and pruning.
+//!
+//! All randomness draws from [`quovla_model::Rng`], so a resumed run repeats an
+//! uninterrupted one. The model, the objective and the training loop live elsewhere
+//! (`quovla-model`, the CLI).
+
+pub mod checkpoint;
+pub mod config;
+mod error;
+pub mod schedule;
+
+pub use config::{ConfigError, TrainConfig};
+pub use error::{Error, Result};
+pub use schedule::Schedule;
