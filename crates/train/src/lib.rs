@@ -15,11 +15,13 @@
 //! uninterrupted one. The model, the objective and the training loop live elsewhere
 //! (`quovla-model`, the CLI).
 
+pub mod adamw;
 pub mod checkpoint;
 pub mod config;
 mod error;
 pub mod schedule;
 
+pub use adamw::{AdamW, AdamWOptions, StepStats};
 pub use config::{ConfigError, TrainConfig};
 pub use error::{Error, Result};
 pub use schedule::Schedule;
