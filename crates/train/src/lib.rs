@@ -19,9 +19,11 @@ pub mod adamw;
 pub mod checkpoint;
 pub mod config;
 mod error;
+pub mod loader;
 pub mod schedule;
 
 pub use adamw::{AdamW, AdamWOptions, StepStats};
 pub use config::{ConfigError, TrainConfig};
 pub use error::{Error, Result};
+pub use loader::{Batch, DataShape, LoaderOptions, LoaderState, TrainLoader, ValidationLoader};
 pub use schedule::Schedule;
