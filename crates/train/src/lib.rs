@@ -23,6 +23,7 @@ pub mod loader;
 pub mod schedule;
 
 pub use adamw::{AdamW, AdamWOptions, StepStats};
+pub use checkpoint::{Checkpoint, CheckpointState};
 pub use config::{ConfigError, TrainConfig};
 pub use error::{Error, Result};
 pub use loader::{Batch, DataShape, LoaderOptions, LoaderState, TrainLoader, ValidationLoader};
