@@ -1,5 +1,5 @@
-//! `quovla`: inspect and print robot logs (MCAP, ROS1 bags, ROS2 bags), and — as the other
-//! crates land — convert them to training data and train QuoVLA policies.
+//! `quovla`: inspect and print robot logs (MCAP, ROS1 bags, ROS2 bags), convert them to
+//! training data, and train and sample QuoVLA policies.
 //!
 //! Exit codes: 0 success, 1 bad input (or validation findings), 2 usage errors.
 
@@ -16,6 +16,7 @@ mod inspect;
 mod objective_cmd;
 mod stats_cmd;
 mod timefmt;
+mod train_cmd;
 mod validate_cmd;
 
 #[derive(Parser)]
@@ -67,6 +68,10 @@ enum Command {
     Validate(validate_cmd::Args),
     /// Evaluate the QuoVLA objective's pieces on given tensors (the trainer's own functions).
     Objective(objective_cmd::Args),
+    /// Train a QuoVLA policy on a chunk dataset (`--resume` continues bit for bit).
+    Train(train_cmd::TrainArgs),
+    /// Sample an un-normalized action chunk for a dataset frame from a checkpoint.
+    Sample(train_cmd::SampleArgs),
 }
 
 fn main() -> ExitCode {
@@ -85,6 +90,8 @@ fn main() -> ExitCode {
         Command::Chunk(args) => chunk_cmd::run(&args),
         Command::Validate(args) => validate_cmd::run(&args),
         Command::Objective(args) => objective_cmd::run(&args),
+        Command::Train(args) => train_cmd::run_train(&args),
+        Command::Sample(args) => train_cmd::run_sample(&args),
     };
     match result {
         Ok(code) => code,

@@ -73,6 +73,12 @@ pub enum Error {
     /// The config is invalid.
     #[error(transparent)]
     Config(#[from] crate::config::ConfigError),
+    /// The model could not be built, loaded or run.
+    #[error(transparent)]
+    Model(#[from] quovla_model::ModelError),
+    /// Norm stats could not be applied.
+    #[error("norm stats: {0}")]
+    Stats(#[from] quovla_stats::StatsError),
 }
 
 impl Error {

@@ -20,7 +20,9 @@ pub mod checkpoint;
 pub mod config;
 mod error;
 pub mod loader;
+pub mod policy;
 pub mod schedule;
+pub mod trainer;
 
 pub use adamw::{AdamW, AdamWOptions, StepStats};
 pub use checkpoint::{Checkpoint, CheckpointState};

@@ -973,6 +973,12 @@ impl Image {
     }
 }
 
+/// What the model sees of an encoded (PNG/JPEG) camera frame at inference: decoded,
+/// `resize_with_pad` to `side`, CHW values in `[-1, 1]` (no augmentation).
+pub fn preprocess_image(bytes: &[u8], side: u32) -> std::result::Result<Vec<f32>, String> {
+    process_image(bytes, side, None)
+}
+
 /// Decode, resize with padding, augment, scale: CHW values in `[-1, 1]`.
 fn process_image(
     bytes: &[u8],
