@@ -1,0 +1,117 @@
+//! `quovla train` and `quovla sample` end to end on the fixtures: a run stopped and resumed
+//! equals an uninterrupted one bit for bit; sampling prints the chunk with the ground truth;
+//! bad configs fail naming the key.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::{quovla, repo};
+
+fn s(p: &Path) -> String {
+    p.display().to_string()
+}
+
+fn temp(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("quovla-train-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// The fixtures converted and chunked (no augmentation randomness is involved in building).
+fn chunks(root: &Path) -> PathBuf {
+    let frames = root.join("frames");
+    let chunks = root.join("chunks");
+    let fixtures = repo().join("fixtures");
+    let out = quovla(&["convert", "--config", &s(&fixtures.join("convert.toml")), "--output", &s(&frames), "--quiet", &s(&fixtures)]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = quovla(&["chunk", &s(&frames), "--output", &s(&chunks)]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    chunks
+}
+
+fn config(root: &Path, dataset: &Path, run: &str, extra: &str) -> PathBuf {
+    let path = root.join(format!("{run}.toml"));
+    let text = format!(
+        "dataset = {:?}\noutput = {:?}\npreset = \"tiny\"\nsteps = 4\nbatch_size = 4\nseed = 3\nlog_every = 1\n{extra}\n\
+         [optimizer]\nlr = 1e-3\n[schedule]\nwarmup_steps = 2\ndecay_steps = 4\ndecay_lr = 1e-4\n\
+         [checkpoint]\nevery = 2\nkeep = 3\n[validation]\nevery = 0\nbatches = 1\n",
+        s(dataset),
+        s(&root.join(run))
+    );
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
+    let root = temp("resume");
+    let data = chunks(&root);
+    let straight = config(&root, &data, "straight", "");
+    let out = quovla(&["train", "--config", &s(&straight), "--quiet", "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(summary["steps"], 4);
+    let v = &summary["validation"];
+    assert!(v["action_mse"].as_f64().unwrap().is_finite() && v["baseline_mse"].as_f64().unwrap() > 0.0);
+
+    let split = config(&root, &data, "split", "");
+    let out = quovla(&["train", "--config", &s(&split), "--quiet", "--stop-at", "2"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(root.join("split/checkpoints/step-000002").is_dir());
+    assert!(!root.join("split/checkpoints/step-000004").exists());
+    let out = quovla(&["train", "--config", &s(&split), "--quiet", "--resume"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for file in ["model.safetensors", "optimizer.safetensors", "state.json"] {
+        let a = std::fs::read(root.join("straight/checkpoints/step-000004").join(file)).unwrap();
+        let b = std::fs::read(root.join("split/checkpoints/step-000004").join(file)).unwrap();
+        assert!(a == b, "{file} differs between the uninterrupted and the resumed run");
+    }
+    // The per-step losses agree too (timings aside).
+    let losses = |run: &str| -> Vec<(u64, f64)> {
+        std::fs::read_to_string(root.join(run).join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .filter_map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                Some((v.get("step")?.as_u64()?, v.get("loss")?.as_f64()?))
+            })
+            .collect()
+    };
+    assert_eq!(losses("straight"), losses("split"));
+    assert_eq!(losses("straight").len(), 4);
+
+    let out = quovla(&["sample", "--checkpoint", &s(&root.join("straight")), "--dataset", &s(&data), "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(doc["checkpoint_step"], 4);
+    let actions = doc["actions"].as_array().unwrap();
+    assert_eq!(actions.len(), 50);
+    assert_eq!(actions[0].as_array().unwrap().len(), 7);
+    assert_eq!(doc["ground_truth"].as_array().unwrap().len(), 50);
+    assert!(doc["mse"].as_f64().unwrap().is_finite());
+    let again = quovla(&["sample", "--checkpoint", &s(&root.join("straight")), "--dataset", &s(&data), "--json"]);
+    assert_eq!(out.stdout, again.stdout, "sampling with the same seed is deterministic");
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn bad_train_configs_fail_naming_the_key() {
+    let root = temp("bad");
+    let data = root.join("missing-dataset");
+    let cfg = config(&root, &data, "bad", "[quotient]\nbitz = 4\n");
+    let out = quovla(&["train", "--config", &s(&cfg)]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bitz"), "{err}");
+    let cfg = config(&root, &data, "nodata", "");
+    let out = quovla(&["train", "--config", &s(&cfg)]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing-dataset"));
+    let out = quovla(&["train", "--config", &s(&cfg), "--device", "cuda:0"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("cuda"));
+    std::fs::remove_dir_all(&root).unwrap();
+}
