@@ -4,7 +4,7 @@ VENV ?= .venv
 PYTHON := $(VENV)/bin/python
 FIXTURES := fixtures
 
-.PHONY: all build test rust-test peer-test lint fmt demo convert validate chunk venv fixtures bench
+.PHONY: all build test rust-test peer-test lint fmt demo convert validate chunk train sample venv fixtures bench
 OUT ?= out
 QUOVLA := $${CARGO_TARGET_DIR:-target}/release/quovla
 
@@ -14,14 +14,15 @@ build:
 	$(CARGO) build --release -p quovla
 
 ## The main job on the bundled fixtures: inspect one log of each format, convert all of them
-## to a LeRobot v3.0 dataset, validate it, build the 50-step chunk dataset and validate that.
+## to a LeRobot v3.0 dataset, validate it, build the 50-step chunk dataset and validate that,
+## train the tiny QuoVLA preset for a few minutes, and sample an action chunk from it.
 demo: build
 	@for f in $(FIXTURES)/mcap/episode_000.mcap $(FIXTURES)/ros1/episode_000.bag $(FIXTURES)/ros2/episode_000; do \
 		echo "== quovla inspect $$f"; $(QUOVLA) inspect $$f || exit 1; \
 	done
 	@echo "== quovla cat $(FIXTURES)/ros1/episode_001.bag --topic /task --json"
 	@$(QUOVLA) cat $(FIXTURES)/ros1/episode_001.bag --topic /task --json
-	$(MAKE) --no-print-directory convert validate chunk
+	$(MAKE) --no-print-directory convert validate chunk train sample
 
 ## Logs → frame dataset ($(OUT)/fixtures-dataset) with the committed config.
 convert: build
@@ -34,6 +35,15 @@ validate: build
 chunk: build
 	$(QUOVLA) chunk $(OUT)/fixtures-dataset --output $(OUT)/fixtures-chunks --overwrite
 	$(QUOVLA) validate $(OUT)/fixtures-chunks --deep
+
+## Chunk dataset → a trained tiny QuoVLA policy ($(OUT)/demo-run) with configs/demo.toml; prints
+## the validation action MSE next to the mean-action baseline.
+train: build
+	$(QUOVLA) train --config configs/demo.toml
+
+## One sampled action chunk from the demo run, next to the ground truth.
+sample: build
+	$(QUOVLA) sample --checkpoint $(OUT)/demo-run --dataset $(OUT)/fixtures-chunks
 
 ## Everything CI checks: formatting, lints, Rust tests, and the peer tests against Python readers/writers.
 test: lint rust-test peer-test

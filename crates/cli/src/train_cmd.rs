@@ -95,6 +95,7 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
     let show = !args.quiet && std::io::stderr().is_terminal();
     let bar = indicatif::ProgressBar::hidden();
     let mut lines = Vec::new();
+    let mut warned_truncation = false;
     let summary = train(&config, &options, |event| match event {
         Event::Start { step, total, parameters } => {
             if show {
@@ -111,6 +112,12 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
             }
         }
         Event::Step(r) => {
+            if r.truncated_prompts > 0 && !warned_truncation {
+                warned_truncation = true;
+                bar.suspend(|| {
+                    eprintln!("warning: step {}: {} prompts cut to the preset's max_token_len", r.step, r.truncated_prompts)
+                });
+            }
             bar.set_position(r.step);
             bar.set_message(format!(
                 "loss {:.4} l_q {:.4} l_tc {:.4} g {:.3} lr {:.2e} {:.1} samples/s",

@@ -180,7 +180,7 @@ impl ModelConfig {
             },
             horizon: 50,
             action_dim: 32,
-            max_token_len: 64,
+            max_token_len: 96,
             rms_eps: 1e-6,
             ln_eps: 1e-6,
             rope_theta: 10_000.0,

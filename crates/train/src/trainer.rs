@@ -130,6 +130,8 @@ pub struct StepRecord {
     pub time_backward_s: f64,
     /// Optimizer seconds.
     pub time_optimizer_s: f64,
+    /// Prompts of this batch cut to the preset's `max_token_len` (should stay 0).
+    pub truncated_prompts: usize,
 }
 
 /// A validation pass's numbers.
@@ -319,6 +321,7 @@ pub fn train(
             time_forward_s: (t2 - t1).as_secs_f64(),
             time_backward_s: (t3 - t2).as_secs_f64(),
             time_optimizer_s: (t4 - t3).as_secs_f64(),
+            truncated_prompts: input.prefix.tokens.iter().filter(|t| t.truncated).count(),
         };
         if step % config.log_every.max(1) == 0 || step == total {
             serde_json::to_writer(&mut metrics_file, &record)
