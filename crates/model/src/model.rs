@@ -200,6 +200,18 @@ impl QuoVla {
 
     /// SigLIP over `[N, 3, S, S]` images, then the projector: `[N, tokens, d]`.
     pub fn embed_images(&self, images: &Tensor) -> Result<Tensor> {
+        let x = self.vision_tower(images)?;
+        self.lin(
+            &x,
+            "paligemma_with_expert.paligemma.model.multi_modal_projector.linear",
+            true,
+        )
+    }
+
+    /// The SigLIP tower alone over `[N, 3, S, S]` images: the output of its
+    /// `post_layernorm`, `[N, tokens, vision width]`, before the projector (what Hugging
+    /// Face's `SiglipVisionModel` returns as `last_hidden_state`).
+    pub fn vision_tower(&self, images: &Tensor) -> Result<Tensor> {
         let v = &self.config.vision;
         let (n, c, h, w) = images.dims4()?;
         if c != 3 || h != v.image_size || w != v.image_size {
@@ -258,17 +270,12 @@ impl QuoVla {
             )?;
             x = (x + m)?;
         }
-        let x = ops::layer_norm(
+        Ok(ops::layer_norm(
             &x,
             self.p(&format!("{VT}.post_layernorm.weight"))?,
             self.p(&format!("{VT}.post_layernorm.bias"))?,
             eps,
-        )?;
-        self.lin(
-            &x,
-            "paligemma_with_expert.paligemma.model.multi_modal_projector.linear",
-            true,
-        )
+        )?)
     }
 
     /// Token embeddings × √d, `[B, L, d]`.
@@ -325,7 +332,7 @@ impl QuoVla {
         for (s, t) in input.tokens.iter().enumerate() {
             valid[s].extend_from_slice(&t.mask);
         }
-        let mut x = Tensor::cat(&parts, 1)?;
+        let x = Tensor::cat(&parts, 1)?;
         let positions: Vec<Vec<i64>> = valid
             .iter()
             .map(|v| {
@@ -338,24 +345,35 @@ impl QuoVla {
                     .collect()
             })
             .collect();
-        let g = &self.config.vlm;
-        let (cos, sin) =
-            ops::rope_tables(&positions, g.head_dim, self.config.rope_theta, &self.device)?;
         let prefix = Prefix {
             hidden: Tensor::zeros(1, DType::F32, &self.device)?,
             valid,
             positions,
         };
         let mask = prefix.key_mask(0, &self.device)?;
+        let hidden = self.vlm_decoder(&x, &prefix.positions, &mask)?;
+        Ok(Prefix { hidden, ..prefix })
+    }
+
+    /// The VLM's Gemma decoder alone: every layer over `x [B, L, d]` (the embeddings as they
+    /// enter the first layer — [`QuoVla::prefix`] passes image tokens unscaled and text
+    /// embeddings × √d), RoPE at `positions [B][L]`, attention under the additive `mask
+    /// [B, 1, L, L]` (0 = may attend, [`ops::MASKED`] = may not; see [`ops::additive_mask`]),
+    /// then the final RMSNorm: `[B, L, d]`. [`QuoVla::prefix`] is this with its bidirectional
+    /// mask over real tokens; a causal mask gives Hugging Face's `GemmaModel` hidden states.
+    pub fn vlm_decoder(&self, x: &Tensor, positions: &[Vec<i64>], mask: &Tensor) -> Result<Tensor> {
+        let g = &self.config.vlm;
+        let (cos, sin) =
+            ops::rope_tables(positions, g.head_dim, self.config.rope_theta, &self.device)?;
+        let mut x = x.clone();
         for i in 0..g.layers {
-            x = self.vlm_layer(&x, &format!("{LM}.layers.{i}"), g, &cos, &sin, &mask)?;
+            x = self.vlm_layer(&x, &format!("{LM}.layers.{i}"), g, &cos, &sin, mask)?;
         }
-        let hidden = ops::gemma_rms_norm(
+        Ok(ops::gemma_rms_norm(
             &x,
             self.p(&format!("{LM}.norm.weight"))?,
             self.config.rms_eps,
-        )?;
-        Ok(Prefix { hidden, ..prefix })
+        )?)
     }
 
     fn vlm_layer(
