@@ -25,10 +25,26 @@ fn chunks(root: &Path) -> PathBuf {
     let frames = root.join("frames");
     let chunks = root.join("chunks");
     let fixtures = repo().join("fixtures");
-    let out = quovla(&["convert", "--config", &s(&fixtures.join("convert.toml")), "--output", &s(&frames), "--quiet", &s(&fixtures)]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = quovla(&[
+        "convert",
+        "--config",
+        &s(&fixtures.join("convert.toml")),
+        "--output",
+        &s(&frames),
+        "--quiet",
+        &s(&fixtures),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let out = quovla(&["chunk", &s(&frames), "--output", &s(&chunks)]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     chunks
 }
 
@@ -51,23 +67,40 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
     let data = chunks(&root);
     let straight = config(&root, &data, "straight", "");
     let out = quovla(&["train", "--config", &s(&straight), "--quiet", "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(summary["steps"], 4);
     let v = &summary["validation"];
-    assert!(v["action_mse"].as_f64().unwrap().is_finite() && v["baseline_mse"].as_f64().unwrap() > 0.0);
+    assert!(
+        v["action_mse"].as_f64().unwrap().is_finite() && v["baseline_mse"].as_f64().unwrap() > 0.0
+    );
 
     let split = config(&root, &data, "split", "");
     let out = quovla(&["train", "--config", &s(&split), "--quiet", "--stop-at", "2"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(root.join("split/checkpoints/step-000002").is_dir());
     assert!(!root.join("split/checkpoints/step-000004").exists());
     let out = quovla(&["train", "--config", &s(&split), "--quiet", "--resume"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     for file in ["model.safetensors", "optimizer.safetensors", "state.json"] {
         let a = std::fs::read(root.join("straight/checkpoints/step-000004").join(file)).unwrap();
         let b = std::fs::read(root.join("split/checkpoints/step-000004").join(file)).unwrap();
-        assert!(a == b, "{file} differs between the uninterrupted and the resumed run");
+        assert!(
+            a == b,
+            "{file} differs between the uninterrupted and the resumed run"
+        );
     }
     // The per-step losses agree too (timings aside).
     let losses = |run: &str| -> Vec<(u64, f64)> {
@@ -83,8 +116,19 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
     assert_eq!(losses("straight"), losses("split"));
     assert_eq!(losses("straight").len(), 4);
 
-    let out = quovla(&["sample", "--checkpoint", &s(&root.join("straight")), "--dataset", &s(&data), "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = quovla(&[
+        "sample",
+        "--checkpoint",
+        &s(&root.join("straight")),
+        "--dataset",
+        &s(&data),
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(doc["checkpoint_step"], 4);
     let actions = doc["actions"].as_array().unwrap();
@@ -92,8 +136,18 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
     assert_eq!(actions[0].as_array().unwrap().len(), 7);
     assert_eq!(doc["ground_truth"].as_array().unwrap().len(), 50);
     assert!(doc["mse"].as_f64().unwrap().is_finite());
-    let again = quovla(&["sample", "--checkpoint", &s(&root.join("straight")), "--dataset", &s(&data), "--json"]);
-    assert_eq!(out.stdout, again.stdout, "sampling with the same seed is deterministic");
+    let again = quovla(&[
+        "sample",
+        "--checkpoint",
+        &s(&root.join("straight")),
+        "--dataset",
+        &s(&data),
+        "--json",
+    ]);
+    assert_eq!(
+        out.stdout, again.stdout,
+        "sampling with the same seed is deterministic"
+    );
     std::fs::remove_dir_all(&root).unwrap();
 }
 
