@@ -238,13 +238,13 @@ impl ModelConfig {
     /// Checks the sizes fit together (head splits, the expert's prefix projections).
     pub fn check(&self) -> Result<(), String> {
         let v = &self.vision;
-        if v.patch_size == 0 || v.image_size % v.patch_size != 0 {
+        if v.patch_size == 0 || !v.image_size.is_multiple_of(v.patch_size) {
             return Err(format!(
                 "vision.image_size {} is not a multiple of patch_size {}",
                 v.image_size, v.patch_size
             ));
         }
-        if v.heads == 0 || v.width % v.heads != 0 {
+        if v.heads == 0 || !v.width.is_multiple_of(v.heads) {
             return Err(format!(
                 "vision.width {} not divisible by heads {}",
                 v.width, v.heads
@@ -272,7 +272,7 @@ impl ModelConfig {
             if q.layers == 0 {
                 return Err("quotient.layers must be at least 1".into());
             }
-            if q.heads == 0 || self.vlm.width % q.heads != 0 {
+            if q.heads == 0 || !self.vlm.width.is_multiple_of(q.heads) {
                 return Err(format!(
                     "quotient.heads {} must divide the VLM width {}",
                     q.heads, self.vlm.width

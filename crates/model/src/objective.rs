@@ -136,7 +136,9 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
-    /// A plain f64 reading of DESIGN §6 for one sample `v[t][d]`.
+    /// A plain f64 reading of DESIGN §6 for one sample `v[t][d]` (indexed loops on purpose:
+    /// they transcribe the sums).
+    #[allow(clippy::needless_range_loop)]
     fn c_of_n(v: &[Vec<f64>], l1: f64, l2: f64) -> f64 {
         let t = v.len();
         let d = v[0].len();
