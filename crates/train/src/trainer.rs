@@ -241,12 +241,7 @@ pub fn train(
                 ));
             }
             let opt = ck.load_optimizer(&params, adam_options.clone())?;
-            (
-                opt,
-                ck.state.rngs.clone(),
-                ck.state.loader.clone(),
-                ck.state.step,
-            )
+            (opt, ck.state.rngs.clone(), ck.state.loader, ck.state.step)
         }
         None => {
             if let Some(folder) = &config.weights {
