@@ -388,27 +388,32 @@ fn decode_png(bytes: &[u8]) -> std::result::Result<(Vec<u8>, usize, usize), Stri
 }
 
 fn decode_jpeg(bytes: &[u8]) -> std::result::Result<(Vec<u8>, usize, usize), String> {
-    let mut decoder = jpeg_decoder::Decoder::new(std::io::Cursor::new(bytes));
-    decoder.set_max_decoding_buffer_size(1 << 30);
+    use zune_core::{bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions};
+    // zune-jpeg (what the image crate decodes with) converts grey, YCbCr and CMYK to RGB; one
+    // thread per image.
+    let options = DecoderOptions::default()
+        .jpeg_set_out_colorspace(ColorSpace::RGB)
+        .set_strict_mode(false)
+        .set_max_width(MAX_JPEG_SIDE)
+        .set_max_height(MAX_JPEG_SIDE);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
     let pixels = decoder.decode().map_err(|e| format!("JPEG: {e}"))?;
-    let info = decoder
-        .info()
+    let (w, h) = decoder
+        .dimensions()
         .ok_or_else(|| "JPEG: no frame header".to_string())?;
-    let (w, h) = (info.width as usize, info.height as usize);
-    let rgb = match info.pixel_format {
-        jpeg_decoder::PixelFormat::RGB24 => pixels,
-        jpeg_decoder::PixelFormat::L8 => pixels.iter().flat_map(|&g| [g, g, g]).collect(),
-        jpeg_decoder::PixelFormat::L16 => pixels
-            .chunks_exact(2)
-            .flat_map(|p| [p[0], p[0], p[0]])
-            .collect(),
-        jpeg_decoder::PixelFormat::CMYK32 => return Err("JPEG: CMYK is not supported".into()),
+    let rgb = match decoder.output_colorspace() {
+        Some(ColorSpace::RGB) => pixels,
+        Some(ColorSpace::Luma) => pixels.iter().flat_map(|&g| [g, g, g]).collect(),
+        other => return Err(format!("JPEG: unexpected output colour space {other:?}")),
     };
     if rgb.len() != w * h * 3 {
         return Err("JPEG: unexpected pixel buffer size".into());
     }
     Ok((rgb, w, h))
 }
+
+/// The largest JPEG side decoded (a damaged header cannot size a huge allocation).
+const MAX_JPEG_SIDE: usize = 16_384;
 
 /// Width and height from a PNG header without decoding (every frame is checked this way;
 /// only the sampled ones are decoded).

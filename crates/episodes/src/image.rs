@@ -8,9 +8,7 @@
 use std::io::Cursor;
 
 use bytes::Bytes;
-use image::codecs::jpeg::JpegEncoder;
 use image::codecs::png::{CompressionType, FilterType as PngFilter, PngEncoder};
-use image::imageops::FilterType;
 use image::{ExtendedColorType, ImageEncoder, ImageReader, Limits, RgbImage};
 use rayon::prelude::*;
 
@@ -48,6 +46,12 @@ pub enum ImageError {
         /// `jpeg`, `png`, or what the `format` field said.
         format: String,
         /// The decoder's message.
+        message: String,
+    },
+    /// Resizing failed (should not happen for valid RGB buffers).
+    #[error("resize failed: {message}")]
+    Resize {
+        /// The resizer's message.
         message: String,
     },
     /// The encoder failed (should not happen for valid RGB buffers).
@@ -316,27 +320,62 @@ fn decode_compressed(format: &str, data: &[u8]) -> Result<RgbImage, ImageError> 
 
 /// openpi's `resize_with_pad`: scale by `max(w / W, h / H)` so the image fits inside `W×H`
 /// with its aspect kept (sides truncated to integers, as openpi's `int()` does), then centre it
-/// on black, the odd pixel of padding going to the bottom/right. Scaling uses a triangle
-/// (linear) filter whose support widens when shrinking, i.e. antialiased linear like
-/// `jax.image.resize(..., "linear")`. An image already `W×H` is returned unchanged.
-pub fn resize_with_pad(img: &RgbImage, width: u32, height: u32) -> RgbImage {
+/// on black, the odd pixel of padding going to the bottom/right. Scaling is Pillow's
+/// `Image.resize(..., BILINEAR)` (what openpi calls): a triangle filter whose support widens
+/// when shrinking, i.e. antialiased linear like `jax.image.resize(..., "linear")`, in Pillow's
+/// fixed-point arithmetic (`fast_image_resize`, whose SIMD paths give the same bytes as its
+/// scalar one). An image already `W×H` is returned unchanged.
+pub fn resize_with_pad(img: &RgbImage, width: u32, height: u32) -> Result<RgbImage, ImageError> {
     let (cw, ch) = img.dimensions();
     if (cw, ch) == (width, height) {
-        return img.clone();
+        return Ok(img.clone());
     }
     let (rw, rh) = resized_size(cw, ch, width, height);
     let scaled;
     let src = if (rw, rh) == (cw, ch) {
         img
     } else {
-        scaled = image::imageops::resize(img, rw, rh, FilterType::Triangle);
+        scaled = scale_bilinear(img, rw, rh)?;
         &scaled
     };
-    let mut out = RgbImage::new(width, height);
-    let left = (width - rw) / 2;
-    let top = (height - rh) / 2;
-    image::imageops::replace(&mut out, src, i64::from(left), i64::from(top));
-    out
+    if (rw, rh) == (width, height) {
+        return Ok(src.clone());
+    }
+    let (w, rw, rh) = (width as usize, rw as usize, rh as usize);
+    let left = (w - rw) / 2;
+    let top = (height as usize - rh) / 2;
+    let mut out = vec![0u8; w * height as usize * 3];
+    for (y, row) in src.as_raw().chunks_exact(rw * 3).enumerate() {
+        let at = ((top + y) * w + left) * 3;
+        out[at..at + rw * 3].copy_from_slice(row);
+    }
+    RgbImage::from_raw(width, height, out).ok_or_else(|| resize_error("buffer size mismatch"))
+}
+
+fn resize_error(message: impl std::fmt::Display) -> ImageError {
+    ImageError::Resize {
+        message: message.to_string(),
+    }
+}
+
+/// Pillow's BILINEAR convolution resize of an RGB image.
+fn scale_bilinear(img: &RgbImage, width: u32, height: u32) -> Result<RgbImage, ImageError> {
+    use fast_image_resize as fir;
+    let src = fir::images::ImageRef::new(
+        img.width(),
+        img.height(),
+        img.as_raw(),
+        fir::PixelType::U8x3,
+    )
+    .map_err(resize_error)?;
+    let mut dst = fir::images::Image::new(width, height, fir::PixelType::U8x3);
+    let options = fir::ResizeOptions::new()
+        .resize_alg(fir::ResizeAlg::Convolution(fir::FilterType::Bilinear));
+    fir::Resizer::new()
+        .resize(&src, &mut dst, &options)
+        .map_err(resize_error)?;
+    RgbImage::from_raw(width, height, dst.into_vec())
+        .ok_or_else(|| resize_error("buffer size mismatch"))
 }
 
 /// The size the image is scaled to before padding (openpi's arithmetic, in f64 like Python).
@@ -365,17 +404,33 @@ pub fn encode(img: &RgbImage, output: OutputFormat) -> Result<Vec<u8>, ImageErro
                 PngEncoder::new_with_quality(&mut buf, compression, PngFilter::Adaptive)
                     .write_image(img.as_raw(), w, h, ExtendedColorType::Rgb8)
             }
-            OutputFormat::Jpeg(q) => JpegEncoder::new_with_quality(&mut buf, q).write_image(
-                img.as_raw(),
-                w,
-                h,
-                ExtendedColorType::Rgb8,
-            ),
+            OutputFormat::Jpeg(q) => return encode_jpeg(img, q),
         };
     result.map_err(|e| ImageError::Encode {
         format: output.format().as_str().into(),
         message: e.to_string(),
     })?;
+    Ok(buf)
+}
+
+/// Baseline JPEG with the IJG quality scaling of the standard tables and no chroma
+/// subsampling (4:4:4 at every quality, as image's encoder wrote before). `jpeg-encoder`, whose
+/// AVX2 colour conversion and DCT are picked at run time and give the same bytes as its scalar
+/// code.
+fn encode_jpeg(img: &RgbImage, quality: u8) -> Result<Vec<u8>, ImageError> {
+    let err = |message: String| ImageError::Encode {
+        format: "jpeg".into(),
+        message,
+    };
+    let (w, h) = img.dimensions();
+    let side = |v: u32| u16::try_from(v).map_err(|_| err(format!("{w}×{h} is too large")));
+    let (w16, h16) = (side(w)?, side(h)?);
+    let mut buf = Vec::with_capacity(img.as_raw().len() / 8);
+    let mut encoder = jpeg_encoder::Encoder::new(&mut buf, quality.clamp(1, 100));
+    encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::F_1_1);
+    encoder
+        .encode(img.as_raw(), w16, h16, jpeg_encoder::ColorType::Rgb)
+        .map_err(|e| err(e.to_string()))?;
     Ok(buf)
 }
 
@@ -398,7 +453,7 @@ pub fn process_image(
 ) -> Result<EncodedImage, ImageError> {
     let rgb = decode_rgb(input)?;
     let rgb = match resize {
-        Some((w, h)) => resize_with_pad(&rgb, w, h),
+        Some((w, h)) => resize_with_pad(&rgb, w, h)?,
         None => rgb,
     };
     let bytes = encode(&rgb, output)?;
@@ -549,7 +604,7 @@ mod tests {
         // A wide white image on a square canvas: white band centred vertically, black above
         // and below; the odd padding row goes to the bottom.
         let white = RgbImage::from_pixel(100, 30, image::Rgb([255, 255, 255]));
-        let out = resize_with_pad(&white, 50, 50);
+        let out = resize_with_pad(&white, 50, 50).expect("resize");
         assert_eq!(out.dimensions(), (50, 50));
         // 35 rows of padding: 17 on top, 18 below.
         let row_is = |y: u32, v: u8| (0..50).all(|x| out.get_pixel(x, y).0 == [v, v, v]);
@@ -558,12 +613,12 @@ mod tests {
         assert!(row_is(32, 0) && row_is(49, 0));
         // A tall image pads left and right.
         let tall = RgbImage::from_pixel(30, 60, image::Rgb([255, 255, 255]));
-        let out = resize_with_pad(&tall, 40, 40);
+        let out = resize_with_pad(&tall, 40, 40).expect("resize");
         // scaled to 20×40, 10 columns of black each side.
         let col_is = |x: u32, v: u8| (0..40).all(|y| out.get_pixel(x, y).0 == [v, v, v]);
         assert!(col_is(9, 0) && col_is(10, 255) && col_is(29, 255) && col_is(30, 0));
         // Same size: unchanged.
-        assert_eq!(resize_with_pad(&tall, 30, 60), tall);
+        assert_eq!(resize_with_pad(&tall, 30, 60).expect("resize"), tall);
     }
 
     #[test]
