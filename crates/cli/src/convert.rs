@@ -1,9 +1,10 @@
 //! `quovla convert` (logs → a LeRobot v3.0 frame dataset) and `quovla merge` (shard datasets →
 //! one dataset, byte-identical to converting everything in one process).
 //!
-//! Logs are extracted in parallel (rayon) in windows of a few logs, and their episodes written
-//! in input order, so the output does not depend on the thread count and memory is bounded by
-//! the episodes of one window. The dataset is built in a temporary folder beside the target and
+//! Logs are extracted on their own threads, a window of a few at a time (their image work on
+//! one rayon pool), streaming episodes to the writer, which writes them in input order while
+//! the extraction goes on: the output does not depend on the thread count and memory is
+//! bounded by a few episodes per log of the window. The dataset is built in a temporary folder beside the target and
 //! renamed into place by the writer only when complete.
 
 use std::io::IsTerminal;
@@ -16,8 +17,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use quovla_dataset::{
     CameraFeature, DatasetSpec, DatasetWriter, ImageFormat, VectorFeature, WriteOptions,
 };
-use quovla_episodes::{ConvertConfig, ExtractOptions, LogExtraction, SyncReport};
-use rayon::prelude::*;
+use quovla_episodes::{ConvertConfig, EpisodeError, EpisodeOutcome, ExtractOptions, SyncReport};
 use serde::Serialize;
 
 /// Where each conversion's sync report goes, inside the dataset (LeRobot ignores it).
@@ -280,6 +280,35 @@ fn report_json(
     Ok(value)
 }
 
+/// Episodes a log's extraction may run ahead of the writer.
+const EPISODES_AHEAD: usize = 2;
+
+/// What a log's extraction thread sends the writer: its episodes in order, then how it ended
+/// (`Some(reason)`: the whole log was skipped).
+enum Event {
+    Outcome(Box<EpisodeOutcome>),
+    Done(Result<Option<String>, EpisodeError>),
+}
+
+/// Extracts one log, streaming its episodes to `tx`; stops when the receiver is gone.
+fn extract_to(
+    path: &Path,
+    config: &ConvertConfig,
+    options: &ExtractOptions,
+    tx: std::sync::mpsc::SyncSender<Event>,
+) {
+    let result = quovla_episodes::open(path, options).and_then(|log| {
+        quovla_episodes::stream_episodes(&log, config, options, &mut |outcome| {
+            tx.send(Event::Outcome(Box::new(outcome)))
+                .map_err(|_| EpisodeError::Stopped {
+                    path: path.to_path_buf(),
+                })
+        })
+    });
+    // Nobody to tell when the receiver is gone.
+    let _ = tx.send(Event::Done(result));
+}
+
 /// `quovla convert`.
 pub fn run_convert(args: &ConvertArgs) -> anyhow::Result<ExitCode> {
     let started = Instant::now();
@@ -302,6 +331,7 @@ pub fn run_convert(args: &ConvertArgs) -> anyhow::Result<ExitCode> {
             msg_path: args.msg_path.clone(),
             ..Default::default()
         },
+        pool: None,
     };
     let mut writer = DatasetWriter::create(
         &args.output,
@@ -321,50 +351,82 @@ pub fn run_convert(args: &ConvertArgs) -> anyhow::Result<ExitCode> {
         input_bytes: 0,
     };
     let mut reports = SyncReportFile::default();
-    // A window of logs in flight: enough to keep every core busy, few enough that memory holds
-    // only their episodes.
-    let window = pool.current_num_threads().max(1) * 2;
-    for batch in logs.chunks(window) {
-        let results: Vec<Result<LogExtraction, quovla_episodes::EpisodeError>> =
-            pool.install(|| {
-                batch
-                    .par_iter()
-                    .map(|path| {
-                        let log = quovla_episodes::open(path, &options)?;
-                        quovla_episodes::extract_log(&log, &config, &options)
-                    })
-                    .collect()
-            });
-        for (path, result) in batch.iter().zip(results) {
-            let extraction = result?;
-            totals.input_bytes += input_size(path);
-            if let Some(reason) = &extraction.skipped_log {
-                totals.skipped_logs += 1;
-                reports.skipped.push(
-                    serde_json::json!({ "source": path.display().to_string(), "reason": reason }),
-                );
+    let mut on_event = |path: &Path, event: Event| -> anyhow::Result<()> {
+        match event {
+            Event::Outcome(outcome) => match *outcome {
+                EpisodeOutcome::Kept(episode, report) => {
+                    let frames = episode.len() as u64;
+                    let written = writer
+                        .write_episode(&to_dataset_episode(episode))
+                        .with_context(|| format!("{}: writing an episode", path.display()))?;
+                    totals.episodes += 1;
+                    totals.frames += frames;
+                    totals.dropped += report.frames_dropped as u64;
+                    reports.episodes.push(report_json(&report, Some(written))?);
+                }
+                EpisodeOutcome::Skipped(report) => {
+                    totals.skipped_episodes += 1;
+                    reports.skipped.push(report_json(&report, None)?);
+                }
+            },
+            Event::Done(result) => {
+                totals.input_bytes += input_size(path);
+                if let Some(reason) = result? {
+                    totals.skipped_logs += 1;
+                    reports.skipped.push(
+                        serde_json::json!({ "source": path.display().to_string(), "reason": reason }),
+                    );
+                }
+                bar.inc(1);
+                bar.set_message(format!(
+                    "{} episodes, {} frames",
+                    totals.episodes, totals.frames
+                ));
             }
-            for report in &extraction.skipped {
-                totals.skipped_episodes += 1;
-                reports.skipped.push(report_json(report, None)?);
-            }
-            for (episode, report) in extraction.episodes {
-                let frames = episode.len() as u64;
-                let written = writer
-                    .write_episode(&to_dataset_episode(episode))
-                    .with_context(|| format!("{}: writing an episode", path.display()))?;
-                totals.episodes += 1;
-                totals.frames += frames;
-                totals.dropped += report.frames_dropped as u64;
-                reports.episodes.push(report_json(&report, Some(written))?);
-            }
-            bar.inc(1);
-            bar.set_message(format!(
-                "{} episodes, {} frames",
-                totals.episodes, totals.frames
-            ));
         }
-    }
+        Ok(())
+    };
+    // A window of logs in flight, each extracted on its own thread (its image batches on the
+    // pool) and streaming its episodes through a bounded channel; this thread writes them in
+    // input order, so the output does not depend on the thread count, writing overlaps with
+    // extraction, and memory holds a few episodes per log of the window.
+    let window = pool.current_num_threads().max(1) * 2;
+    let pool = std::sync::Arc::new(pool);
+    let options = ExtractOptions {
+        pool: Some(pool.clone()),
+        ..options
+    };
+    std::thread::scope(|scope| -> anyhow::Result<()> {
+        let mut pending = logs.iter();
+        let mut in_flight = std::collections::VecDeque::new();
+        loop {
+            while in_flight.len() < window {
+                let Some(path) = pending.next() else { break };
+                let (tx, rx) = std::sync::mpsc::sync_channel(EPISODES_AHEAD);
+                let (config, options) = (&config, &options);
+                scope.spawn(move || extract_to(path, config, options, tx));
+                in_flight.push_back((path, rx));
+            }
+            let Some((path, rx)) = in_flight.pop_front() else {
+                return Ok(());
+            };
+            loop {
+                let Ok(event) = rx.recv() else {
+                    bail!(
+                        "{}: the extraction thread stopped unexpectedly",
+                        path.display()
+                    );
+                };
+                let done = matches!(event, Event::Done(_));
+                on_event(path, event)?;
+                if done {
+                    break;
+                }
+            }
+        }
+        // Returning drops the receivers still in flight: their extractions stop at their next
+        // episode, and the scope waits for them.
+    })?;
     if totals.episodes == 0 {
         bail!("no episode with a complete frame in any input; nothing to write (see the config's sync settings)");
     }

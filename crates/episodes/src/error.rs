@@ -233,6 +233,13 @@ pub enum EpisodeError {
         /// Which sources were tried.
         why: String,
     },
+    /// A streaming extraction's consumer stopped taking episodes (it failed, or has what it
+    /// needs); the extraction stopped too.
+    #[error("{path}: extraction stopped: nothing takes its episodes any more")]
+    Stopped {
+        /// The log.
+        path: PathBuf,
+    },
 }
 
 /// `0.412 s`, for ages and bounds in messages.

@@ -20,7 +20,7 @@ use crate::episode::{
     DropRecord, Episode, EpisodeOutcome, LogExtraction, StreamReport, SyncReport,
 };
 use crate::error::{fmt_secs, EpisodeError};
-use crate::image::{process_image, EncodedImage, ImageError, ImageMsg, RawFields};
+use crate::image::{process_image, EncodedImage, ImageError, ImageMsg, OutputFormat, RawFields};
 use crate::select::{extract, JointCache};
 use crate::sync::{lerp, Pick, Sample, StreamBuf};
 use crate::time::{fmt_ns, header_stamp};
@@ -31,6 +31,11 @@ pub struct ExtractOptions {
     /// Options for opening logs; its `msg_path` also serves the decoder (bags without
     /// embedded definitions).
     pub open: OpenOptions,
+    /// The rayon pool the image batches run on; `None`: the current one (the global pool when
+    /// the extraction runs outside any pool). An extraction that blocks in its sink (a bounded
+    /// channel to a writer) should run on a plain thread with this set, never as a task of the
+    /// pool itself: a pool worker blocked in a sink could hold up other tasks it has stolen.
+    pub pool: Option<Arc<rayon::ThreadPool>>,
 }
 
 /// Opens a log and returns its kept episodes, each with its sync report. Skipped episodes and
@@ -111,14 +116,19 @@ pub fn stream_episodes(
                 }
             }
         });
-        for item in rx {
-            let msg = item.map_err(|source| EpisodeError::Log {
-                path: run.path.clone(),
-                source: Box::new(source),
-            })?;
-            run.message(&msg, sink)?;
-        }
-        run.close_segment(sink)
+        let read = || -> Result<(), EpisodeError> {
+            for item in rx {
+                let msg = item.map_err(|source| EpisodeError::Log {
+                    path: run.path.clone(),
+                    source: Box::new(source),
+                })?;
+                run.message(&msg, sink)?;
+            }
+            run.close_segment(sink)
+        };
+        // A failure in an image batch still in flight was queued before this error: report it
+        // first, as if the batch had run in place.
+        read().map_err(|e| run.drain_batches().err().unwrap_or(e))
     })?;
     Ok(None)
 }
@@ -201,6 +211,29 @@ struct Candidate {
     ages: Vec<Age>,
 }
 
+/// One image to process: the message, its camera's resize and output format.
+type ImageWork = (Arc<ImageMsg>, Option<(u32, u32)>, OutputFormat);
+
+fn process_all(work: &[ImageWork]) -> Vec<Result<EncodedImage, ImageError>> {
+    work.par_iter()
+        .map(|(img, resize, output)| process_image(&img.input(), *resize, *output))
+        .collect()
+}
+
+/// Image batches handed to the pool and not yet applied, beyond the newest one: one more
+/// batch queued keeps the pool busy while the sync reads the next.
+const BATCHES_IN_FLIGHT: usize = 2;
+
+type BatchResults = std::thread::Result<Vec<Result<EncodedImage, ImageError>>>;
+
+/// A batch of image jobs running on the pool.
+struct Batch {
+    jobs: Vec<Job>,
+    /// Per job, its index in the batch's unique images.
+    which: Vec<usize>,
+    results: std::sync::mpsc::Receiver<BatchResults>,
+}
+
 struct Job {
     cand: usize,
     cam: usize,
@@ -260,6 +293,10 @@ struct Run<'l> {
     max_window: u64,
     /// Log-level task fallback (metadata, file glob, text), resolved once.
     fallback_task: Option<(String, &'static str)>,
+    /// Where the image batches run (`ExtractOptions::pool`).
+    pool: Option<Arc<rayon::ThreadPool>>,
+    /// Image batches of the current segment still running, oldest first.
+    in_flight: std::collections::VecDeque<Batch>,
 }
 
 impl<'l> Run<'l> {
@@ -327,6 +364,8 @@ impl<'l> Run<'l> {
             camera_sizes: vec![None; plan.cameras.len()],
             max_window,
             fallback_task: None,
+            pool: options.pool.clone(),
+            in_flight: std::collections::VecDeque::new(),
         };
         run.fallback_task = run.fallback_task();
         run.check_topics()?;
@@ -895,7 +934,10 @@ impl<'l> Run<'l> {
         Ok(())
     }
 
-    /// Decodes, resizes and encodes the queued images in parallel.
+    /// Decodes, resizes and encodes the queued images in parallel. Outside the pool's own
+    /// threads the batch is handed to the pool and the sync goes on reading while it runs (at
+    /// most [`BATCHES_IN_FLIGHT`] batches, their results applied in order); on a pool thread it
+    /// runs in place.
     fn run_jobs(&mut self) -> Result<(), EpisodeError> {
         let plan = self.plan;
         let Some(seg) = self.segment.as_mut() else {
@@ -903,26 +945,87 @@ impl<'l> Run<'l> {
         };
         let jobs = std::mem::take(&mut seg.jobs);
         seg.job_frames = 0;
+        if jobs.is_empty() {
+            return Ok(());
+        }
         // A slow camera gives consecutive frames the same message: encode it once.
-        let mut unique: Vec<(usize, Arc<ImageMsg>)> = Vec::new();
+        let mut unique: Vec<ImageWork> = Vec::new();
         let mut seen: HashMap<(usize, usize), usize> = HashMap::new();
         let mut which = Vec::with_capacity(jobs.len());
         for j in &jobs {
             let key = (j.cam, Arc::as_ptr(&j.img) as usize);
             let u = *seen.entry(key).or_insert_with(|| {
-                unique.push((j.cam, j.img.clone()));
+                let c = &plan.cameras[j.cam];
+                unique.push((j.img.clone(), c.resize, c.output));
                 unique.len() - 1
             });
             which.push(u);
         }
-        let results: Vec<Result<EncodedImage, ImageError>> = unique
-            .par_iter()
-            .map(|(cam, img)| {
-                let c = &plan.cameras[*cam];
-                process_image(&img.input(), c.resize, c.output)
-            })
-            .collect();
-        for (j, u) in jobs.iter().zip(which) {
+        let in_place = match &self.pool {
+            Some(pool) => pool.current_thread_index().is_some(),
+            None => rayon::current_thread_index().is_some(),
+        };
+        if in_place {
+            let results = process_all(&unique);
+            return self.apply_batch(&jobs, &which, &results);
+        }
+        let (tx, rx) = std::sync::mpsc::sync_channel(1);
+        let work = move || {
+            let results =
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| process_all(&unique)));
+            // The receiver is gone when the extraction failed meanwhile.
+            let _ = tx.send(results);
+        };
+        match &self.pool {
+            Some(pool) => pool.spawn(work),
+            None => rayon::spawn(work),
+        }
+        self.in_flight.push_back(Batch {
+            jobs,
+            which,
+            results: rx,
+        });
+        while self.in_flight.len() > BATCHES_IN_FLIGHT {
+            self.collect_batch()?;
+        }
+        Ok(())
+    }
+
+    /// Waits for the oldest batch in flight and applies its results.
+    fn collect_batch(&mut self) -> Result<(), EpisodeError> {
+        let Some(batch) = self.in_flight.pop_front() else {
+            return Ok(());
+        };
+        let results = match batch.results.recv() {
+            Ok(Ok(results)) => results,
+            // The batch panicked: as if it had run in place.
+            Ok(Err(panic)) => std::panic::resume_unwind(panic),
+            Err(_) => return Err(unreachable_err(&self.path)),
+        };
+        self.apply_batch(&batch.jobs, &batch.which, &results)
+    }
+
+    /// Waits for every batch in flight.
+    fn drain_batches(&mut self) -> Result<(), EpisodeError> {
+        while !self.in_flight.is_empty() {
+            self.collect_batch()?;
+        }
+        Ok(())
+    }
+
+    /// Puts a batch's images into their candidates (in job order, so the first size seen and
+    /// the first failure do not depend on timing).
+    fn apply_batch(
+        &mut self,
+        jobs: &[Job],
+        which: &[usize],
+        results: &[Result<EncodedImage, ImageError>],
+    ) -> Result<(), EpisodeError> {
+        let plan = self.plan;
+        let Some(seg) = self.segment.as_mut() else {
+            return Err(unreachable_err(&self.path));
+        };
+        for (j, &u) in jobs.iter().zip(which) {
             let cand = &mut seg.candidates[j.cand];
             match &results[u] {
                 Ok(enc) => {
@@ -979,6 +1082,7 @@ impl<'l> Run<'l> {
         }
         self.advance(true)?;
         self.run_jobs()?;
+        self.drain_batches()?;
         let Some(seg) = self.segment.take() else {
             return Ok(());
         };
