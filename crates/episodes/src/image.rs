@@ -415,8 +415,8 @@ pub fn encode(img: &RgbImage, output: OutputFormat) -> Result<Vec<u8>, ImageErro
 
 /// Baseline JPEG with the IJG quality scaling of the standard tables and no chroma
 /// subsampling (4:4:4 at every quality, as image's encoder wrote before). `jpeg-encoder`, whose
-/// AVX2 colour conversion and DCT are picked at run time and give the same bytes as its scalar
-/// code.
+/// AVX2 colour conversion and DCT are picked at run time: deterministic on one machine whatever
+/// the thread count, but a CPU without AVX2 (or aarch64) writes slightly different bytes.
 fn encode_jpeg(img: &RgbImage, quality: u8) -> Result<Vec<u8>, ImageError> {
     let err = |message: String| ImageError::Encode {
         format: "jpeg".into(),
