@@ -21,8 +21,9 @@ size"; CPU = user + system), after one read of the log to warm the page cache:
 
 The check column compares the Python dataset with quovla's: frames per episode, tasks,
 state/action/timestamp/index columns equal (`same`), and the mean absolute pixel difference of
-the decoded camera frames (the resize filters and JPEG encoders differ: libjpeg-turbo + Pillow's
-BILINEAR vs the `image` crate's).
+the decoded camera frames (the resize filter is the same, Pillow's fixed-point BILINEAR, which
+quovla runs through `fast_image_resize`; the JPEG codecs differ: libjpeg-turbo with 4:2:0 chroma
+vs zune-jpeg + jpeg-encoder with 4:4:4).
 """
 
 from __future__ import annotations
@@ -85,8 +86,8 @@ def run_timing(args) -> dict:
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")
     text = proc.stdout
-    m = re.search(r"extract: (\d+) episodes, (\d+) frames, ([0-9.]+) s", text)
-    floors = re.findall(r"floor (\S+): (\d+)/(\d+) images, ([0-9.]+) s", text)
+    m = re.search(r"extract: (\d+) episodes, (\d+) frames, ([0-9.]+) s(?:, cpu ([0-9.]+) s)?", text)
+    floors = re.findall(r"floor (\S+): (\d+)/(\d+) images, ([0-9.]+) s(?:, cpu ([0-9.]+) s)?", text)
     rss = re.search(r"Maximum resident set size \(kbytes\): (\d+)", report)
     if not m or not floors:
         raise RuntimeError(f"unexpected output of the timing example:\n{text}")
@@ -94,7 +95,9 @@ def run_timing(args) -> dict:
     if bad:
         raise RuntimeError(f"codec floor: some images failed: {bad}")
     return {"episodes": int(m[1]), "frames": int(m[2]), "extract_s": float(m[3]),
+            "extract_cpu_s": float(m[4]) if m[4] else None,
             "floor_s": sum(float(f[3]) for f in floors),
+            "floor_cpu_s": sum(float(f[4]) for f in floors) if all(f[4] for f in floors) else None,
             "floor_cameras": {f[0]: {"images": int(f[2]), "seconds": float(f[3])} for f in floors},
             "rss_kib": int(rss[1]) if rss else None, "stdout": text}
 
@@ -184,10 +187,11 @@ line's. frames/s = dataset frames / seconds; a frame is both cameras' images + s
 quovla extract only: read + sync + decode/resize/encode, no dataset written (crates/episodes/examples/timing.rs).
 codec floor: decode + resize_with_pad + encode alone for as many images per camera as frames, from memory
 (quovla_episodes::image::codec_floor, RAYON_NUM_THREADS={jobs}); its RSS column is the example's whole process
-(it holds every camera message of the log in memory for the floor). CPU of those two is not measured apart.
+(it holds every camera message of the log in memory for the floor). Their CPU is the process's own
+(/proc/self/stat) around the extraction and around the floor's codec calls.
 check: --jobs 1 against --jobs 2, every file byte for byte (DESIGN §8: output independent of threads);
 the Python dataset against quovla's (same = equal frames, episodes, tasks, state/action/timestamp/index);
-px = mean |difference| of decoded pixels (grey levels), from different resize filters and JPEG encoders."""
+px = mean |difference| of decoded pixels (grey levels), from the different JPEG decoders and encoders."""
 
 
 def main() -> int:
@@ -232,9 +236,10 @@ def main() -> int:
         say("timing example: extract only, then the codec floor")
         timing = run_timing(args)
         rows.append({"tool": "quovla extract only (no write)", "frames": timing["frames"],
-                     "seconds": timing["extract_s"], "cpu_s": None, "rss_kib": None, "timer": "in process"})
+                     "seconds": timing["extract_s"], "cpu_s": timing["extract_cpu_s"], "rss_kib": None,
+                     "timer": "in process"})
         rows.append({"tool": f"codec floor ({args.jobs} threads)", "frames": timing["frames"],
-                     "seconds": timing["floor_s"], "cpu_s": None, "rss_kib": timing["rss_kib"],
+                     "seconds": timing["floor_s"], "cpu_s": timing["floor_cpu_s"], "rss_kib": timing["rss_kib"],
                      "cameras": timing["floor_cameras"], "timer": "in process, images in memory"})
     say("python (1 process)")
     py = run_python(args, 1)
@@ -263,8 +268,11 @@ def main() -> int:
                   "value": round(ratio, 2), "value_cpu": round(cpu_ratio, 2), "met": ratio >= 10})
     if timing:
         over = q["seconds"] / timing["floor_s"]
-        goals.append({"target": "quovla convert within 1.5x of the codec floor (time / floor time)",
-                      "value": round(over, 2), "met": over <= 1.5})
+        goal = {"target": "quovla convert within 1.5x of the codec floor (time / floor time)",
+                "value": round(over, 2), "met": over <= 1.5}
+        if timing["floor_cpu_s"]:
+            goal["value_cpu"] = round(q["cpu_s"] / timing["floor_cpu_s"], 2)
+        goals.append(goal)
 
     print()
     secs = f", {args.seconds:g} s log" if args.seconds else ""

@@ -15,14 +15,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
     let config = quovla_episodes::ConvertConfig::load(args.next().ok_or("CONFIG")?.as_ref())?;
     let path = args.next().ok_or("LOG")?;
-    let t = Instant::now();
+    let (t, cpu) = (Instant::now(), cpu_seconds());
     let episodes = quovla_episodes::extract_episodes(path.as_ref(), &config, &Default::default())?;
     let extract_s = t.elapsed().as_secs_f64();
+    let extract_cpu = cpu_seconds() - cpu;
     let frames: usize = episodes.iter().map(|(e, _)| e.len()).sum();
     println!(
-        "extract: {} episodes, {frames} frames, {extract_s:.2} s",
+        "extract: {} episodes, {frames} frames, {extract_s:.2} s, cpu {extract_cpu:.2} s",
         episodes.len()
     );
+    drop(episodes);
 
     let what = args.next().unwrap_or_default();
     let log = quovla_logs::open(path.as_ref())?;
@@ -84,16 +86,43 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 }
             })
             .collect();
-        let t = Instant::now();
+        let (t, cpu) = (Instant::now(), cpu_seconds());
         let out = codec_floor(&inputs, cam.resize, cam.output);
         let s = t.elapsed().as_secs_f64();
+        let c = cpu_seconds() - cpu;
         floor_s += s;
         let ok = out.iter().filter(|r| r.is_ok()).count();
-        println!("floor {}: {ok}/{} images, {s:.2} s", cam.name, inputs.len());
+        println!(
+            "floor {}: {ok}/{} images, {s:.2} s, cpu {c:.2} s",
+            cam.name,
+            inputs.len()
+        );
     }
     println!(
         "extract / floor = {:.2} ({extract_s:.2} s / {floor_s:.2} s)",
         extract_s / floor_s.max(1e-9)
     );
     Ok(())
+}
+
+/// CPU time (user + system, all threads) of this process so far, from `/proc/self/stat`, in
+/// seconds (10 ms ticks); 0 where that file is unreadable. On a shared machine it is steadier
+/// than wall time, which also counts the time other processes held the cores.
+fn cpu_seconds() -> f64 {
+    const TICKS_PER_SECOND: f64 = 100.0; // USER_HZ, fixed by the Linux ABI
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // Fields after the parenthesised command name: state is the first, utime the 12th.
+    let Some((_, rest)) = stat.rsplit_once(')') else {
+        return 0.0;
+    };
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
+    (tick(11) + tick(12)) / TICKS_PER_SECOND
 }
