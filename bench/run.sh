@@ -13,6 +13,8 @@
 # reader stops after this many messages and reports the rate of that prefix, whose checksum is
 # compared with quovla's over the same prefix; default 500000, 0 = whole file), PY_MAX_SECONDS
 # (the same by time; default 0 = off), SKIP_CAT=1 (no `quovla cat --json` lines), VENV.
+# Training step: SKIP_TRAIN=1 skips bench/run_train_bench.sh (quovla vs PyTorch, tiny preset;
+# its own ROUNDS, ITERS, TORCH_VENV, SKIP_CHECK).
 # Convert: CONVERT_S (seconds of the `--large jpeg` log, default 600), CONVERT_JOBS (quovla
 # --jobs and the floor's threads, default 2), CONVERT_REPEAT (runs of quovla convert, median;
 # default 1), PY_WORKERS (also run the Python script with a multiprocessing pool of this many
@@ -132,4 +134,11 @@ if [ "${SKIP_DATA:-0}" != 1 ]; then
   "$CARGO" bench -p quovla-stats
   log "running chunk and validate speed (100k frames)"
   "$CARGO" test --release -p quovla-dataset --test speed -- --ignored --nocapture
+fi
+
+if [ "${SKIP_TRAIN:-0}" != 1 ]; then
+  # The training step of the tiny preset: quovla (candle) against the same model in PyTorch on
+  # the CPU, plus the cross-check of the objective on one batch (bench/out/train_bench.json).
+  log "running the training-step bench (quovla vs PyTorch, tiny preset)"
+  bash bench/run_train_bench.sh
 fi
