@@ -991,7 +991,7 @@ fn process_image(
         data: bytes,
     })
     .map_err(|e| e.to_string())?;
-    let rgb = resize_with_pad(&rgb, side, side);
+    let rgb = resize_with_pad(&rgb, side, side).map_err(|e| e.to_string())?;
     let mut img = Image {
         w: side as usize,
         h: side as usize,
