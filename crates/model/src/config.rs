@@ -76,8 +76,10 @@ pub struct QuotientConfig {
     pub alpha_init: f64,
 }
 
-/// The objective's switches and weights (DESIGN §6).
+/// The objective's switches and weights (DESIGN §6); also the train config's `[objective]`
+/// table, so unknown keys are refused and missing ones take the defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct ObjectiveConfig {
     /// `false`: `L = L_q` and no raw branch is computed (Table 5's "w/o dual branch").
     pub dual_branch: bool,

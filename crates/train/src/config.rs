@@ -16,45 +16,11 @@
 
 use std::path::{Path, PathBuf};
 
+use quovla_episodes::toml_location::{key_at, line_col, locate};
 use serde::{Deserialize, Serialize};
 
-/// Why a config could not be loaded (the same shape as the convert config's errors).
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    /// The file could not be read.
-    #[error("{path}: {source}")]
-    Io {
-        /// The config file.
-        path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
-    },
-    /// Not valid TOML, an unknown key, a value of the wrong type, or a missing `dataset`.
-    #[error("{source_name}:{line}:{column}: {message}")]
-    Parse {
-        /// What the config is called (its path, or the name the caller gave).
-        source_name: String,
-        /// 1-based line of the offending key or value (1 when toml gave no place).
-        line: usize,
-        /// 1-based column.
-        column: usize,
-        /// toml's message, prefixed with the key path where toml does not name it.
-        message: String,
-    },
-    /// Well-formed, but a value is out of range or inconsistent with another.
-    #[error("{source_name}:{line}: `{key}`: {message}")]
-    Invalid {
-        /// What the config is called.
-        source_name: String,
-        /// 1-based line of the key (0 when the config did not come from text).
-        line: usize,
-        /// The key as a dotted path (`quotient.bits`, `cameras[1]`).
-        key: String,
-        /// What is wrong and what is expected.
-        message: String,
-    },
-}
+/// Why a config could not be loaded: the convert config's error type (file, line, key path).
+pub use quovla_episodes::ConfigError;
 
 /// Model size.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
@@ -220,30 +186,8 @@ impl Default for QuotientConfig {
     }
 }
 
-/// `[objective]`: `L = L_q + λ_tc · L_tc` (DESIGN §6).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ObjectiveConfig {
-    /// Run the raw reference branch and the temporal-consistency hinge (default true).
-    pub dual_branch: bool,
-    /// λ_tc (default 0.3); 0 is the "no constraint" ablation.
-    pub lambda_tc: f64,
-    /// λ1, weight of the first differences (default 1).
-    pub lambda1: f64,
-    /// λ2, weight of the second differences (default 1).
-    pub lambda2: f64,
-}
-
-impl Default for ObjectiveConfig {
-    fn default() -> Self {
-        ObjectiveConfig {
-            dual_branch: true,
-            lambda_tc: 0.3,
-            lambda1: 1.0,
-            lambda2: 1.0,
-        }
-    }
-}
+/// `[objective]`: `L = L_q + λ_tc · L_tc` (DESIGN §6), the model's own objective config.
+pub use quovla_model::ObjectiveConfig;
 
 /// `[optimizer]`: AdamW with global-norm clipping (openpi's defaults but weight decay).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -643,115 +587,6 @@ fn check_names(key: &str, names: &[String]) -> Result<(), Invalid> {
         }
     }
     Ok(())
-}
-
-/// 1-based line and column of a byte offset.
-fn line_col(text: &str, offset: usize) -> (usize, usize) {
-    let before = text.get(..offset.min(text.len())).unwrap_or("");
-    let line = before.matches('\n').count() + 1;
-    let column = before
-        .rfind('\n')
-        .map_or(before.len(), |j| before.len() - j - 1)
-        + 1;
-    (line, column)
-}
-
-/// The line of a key path like `cameras[1]` or `quotient.bits`: the deepest part of the path
-/// that exists (so a key left at its default points at its table, or 0 when absent).
-fn locate(text: &str, key: &str) -> usize {
-    use toml::de::{DeTable, DeValue};
-    let Ok(root) = DeTable::parse(text) else {
-        return 0;
-    };
-    let mut offset = None;
-    let mut table: Option<&DeTable<'_>> = Some(root.get_ref());
-    let mut value: Option<&DeValue<'_>> = None;
-    for seg in split_key(key) {
-        match seg {
-            KeySeg::Name(name) => {
-                let Some(t) = table else { break };
-                let Some((k, v)) = t.get_key_value(name) else {
-                    break;
-                };
-                offset = Some(k.span().start);
-                value = Some(v.get_ref());
-                table = v.get_ref().as_table();
-            }
-            KeySeg::Index(i) => {
-                let Some(item) = value.and_then(|v| v.as_array()).and_then(|a| a.get(i)) else {
-                    break;
-                };
-                offset = Some(item.span().start);
-                value = Some(item.get_ref());
-                table = item.get_ref().as_table();
-            }
-        }
-    }
-    offset.map_or(0, |o| line_col(text, o).0)
-}
-
-/// The dotted key path of the innermost key or value whose span holds `offset`.
-fn key_at(text: &str, offset: usize) -> Option<String> {
-    use toml::de::{DeTable, DeValue};
-    fn consider(
-        span: std::ops::Range<usize>,
-        offset: usize,
-        p: &str,
-        best: &mut Option<(usize, String)>,
-    ) {
-        if span.contains(&offset) && best.as_ref().is_none_or(|(len, _)| span.len() <= *len) {
-            *best = Some((span.len(), p.to_owned()));
-        }
-    }
-    fn walk(value: &DeValue<'_>, offset: usize, path: &str, best: &mut Option<(usize, String)>) {
-        match value {
-            DeValue::Table(t) => {
-                for (k, v) in t.iter() {
-                    let p = if path.is_empty() {
-                        k.get_ref().to_string()
-                    } else {
-                        format!("{path}.{}", k.get_ref())
-                    };
-                    consider(k.span(), offset, &p, best);
-                    consider(v.span(), offset, &p, best);
-                    walk(v.get_ref(), offset, &p, best);
-                }
-            }
-            DeValue::Array(a) => {
-                for (i, v) in a.iter().enumerate() {
-                    let p = format!("{path}[{i}]");
-                    consider(v.span(), offset, &p, best);
-                    walk(v.get_ref(), offset, &p, best);
-                }
-            }
-            _ => {}
-        }
-    }
-    let root = DeTable::parse(text).ok()?;
-    let mut best = None;
-    walk(&DeValue::Table(root.into_inner()), offset, "", &mut best);
-    best.map(|(_, p)| p)
-}
-
-enum KeySeg<'a> {
-    Name(&'a str),
-    Index(usize),
-}
-
-fn split_key(key: &str) -> Vec<KeySeg<'_>> {
-    let mut out = Vec::new();
-    for part in key.split('.') {
-        let (name, rest) = part.split_at(part.find('[').unwrap_or(part.len()));
-        if !name.is_empty() {
-            out.push(KeySeg::Name(name));
-        }
-        for idx in rest.split('[').filter(|s| !s.is_empty()) {
-            if let Ok(i) = idx.trim_end_matches(']').parse() {
-                out.push(KeySeg::Index(i));
-            }
-        }
-    }
-    out
 }
 
 #[cfg(test)]

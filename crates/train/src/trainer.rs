@@ -46,16 +46,6 @@ pub fn model_config(config: &TrainConfig, shape: &DataShape) -> Result<ModelConf
     Ok(m)
 }
 
-/// The objective's weights from the config.
-pub fn objective_config(config: &TrainConfig) -> quovla_model::ObjectiveConfig {
-    quovla_model::ObjectiveConfig {
-        dual_branch: config.objective.dual_branch,
-        lambda_tc: config.objective.lambda_tc,
-        lambda1: config.objective.lambda1,
-        lambda2: config.objective.lambda2,
-    }
-}
-
 /// The tokenizer a preset uses: bytes for `tiny`, `tokenizer.json` from the weights folder
 /// for `pi05`.
 pub fn tokenizer(config: &TrainConfig) -> Result<Tokenizer> {
@@ -221,7 +211,7 @@ pub fn train(
     let model = QuoVla::new(model_cfg, config.seed, device)?;
     let tokenizer = tokenizer(config)?;
     let format = prompt_format(config);
-    let objective = objective_config(config);
+    let objective = config.objective.clone();
     let params = model.params().vars();
     let adam_options = AdamWOptions::from_config(&config.optimizer);
 
@@ -483,7 +473,7 @@ pub fn validate(
     let mut rng = Rng::derive(config.seed, "validation");
     let objective = quovla_model::ObjectiveConfig {
         dual_branch: false,
-        ..objective_config(config)
+        ..config.objective.clone()
     };
     let (mut flow_sum, mut batches, mut samples) = (0f64, 0usize, 0usize);
     let (mut model_se, mut base_se, mut n) = (0f64, 0f64, 0u64);
