@@ -9,6 +9,17 @@ use std::path::{Path, PathBuf};
 
 use common::{quovla, repo};
 
+/// Runs `quovla` and asserts it succeeded, showing its stderr otherwise.
+fn quovla_ok(args: &[&str]) -> std::process::Output {
+    let out = quovla(args);
+    assert!(
+        out.status.success(),
+        "quovla {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 fn s(p: &Path) -> String {
     p.display().to_string()
 }
@@ -25,7 +36,7 @@ fn chunks(root: &Path) -> PathBuf {
     let frames = root.join("frames");
     let chunks = root.join("chunks");
     let fixtures = repo().join("fixtures");
-    let out = quovla(&[
+    quovla_ok(&[
         "convert",
         "--config",
         &s(&fixtures.join("convert.toml")),
@@ -34,17 +45,7 @@ fn chunks(root: &Path) -> PathBuf {
         "--quiet",
         &s(&fixtures),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let out = quovla(&["chunk", &s(&frames), "--output", &s(&chunks)]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    quovla_ok(&["chunk", &s(&frames), "--output", &s(&chunks)]);
     chunks
 }
 
@@ -53,7 +54,7 @@ fn config(root: &Path, dataset: &Path, run: &str, extra: &str) -> PathBuf {
     let text = format!(
         "dataset = {:?}\noutput = {:?}\npreset = \"tiny\"\nsteps = 4\nbatch_size = 4\nseed = 3\nlog_every = 1\n{extra}\n\
          [optimizer]\nlr = 1e-3\n[schedule]\nwarmup_steps = 2\ndecay_steps = 4\ndecay_lr = 1e-4\n\
-         [checkpoint]\nevery = 2\nkeep = 3\n[validation]\nevery = 0\nbatches = 1\n",
+         [checkpoint]\nevery = 2\nkeep = 3\n[validation]\nevery = 100\nbatches = 1\n",
         s(dataset),
         s(&root.join(run))
     );
@@ -66,12 +67,7 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
     let root = temp("resume");
     let data = chunks(&root);
     let straight = config(&root, &data, "straight", "");
-    let out = quovla(&["train", "--config", &s(&straight), "--quiet", "--json"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = quovla_ok(&["train", "--config", &s(&straight), "--quiet", "--json"]);
     let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(summary["steps"], 4);
     let v = &summary["validation"];
@@ -80,20 +76,10 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
     );
 
     let split = config(&root, &data, "split", "");
-    let out = quovla(&["train", "--config", &s(&split), "--quiet", "--stop-at", "2"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    quovla_ok(&["train", "--config", &s(&split), "--quiet", "--stop-at", "2"]);
     assert!(root.join("split/checkpoints/step-000002").is_dir());
     assert!(!root.join("split/checkpoints/step-000004").exists());
-    let out = quovla(&["train", "--config", &s(&split), "--quiet", "--resume"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    quovla_ok(&["train", "--config", &s(&split), "--quiet", "--resume"]);
     for file in ["model.safetensors", "optimizer.safetensors", "state.json"] {
         let a = std::fs::read(root.join("straight/checkpoints/step-000004").join(file)).unwrap();
         let b = std::fs::read(root.join("split/checkpoints/step-000004").join(file)).unwrap();
@@ -116,7 +102,7 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
     assert_eq!(losses("straight"), losses("split"));
     assert_eq!(losses("straight").len(), 4);
 
-    let out = quovla(&[
+    let out = quovla_ok(&[
         "sample",
         "--checkpoint",
         &s(&root.join("straight")),
@@ -124,11 +110,6 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
         &s(&data),
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(doc["checkpoint_step"], 4);
     let actions = doc["actions"].as_array().unwrap();
