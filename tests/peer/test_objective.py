@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import struct
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -102,10 +103,16 @@ def test_objective_rejects_bad_input(quovla, tmp_path):
     inp = tmp_path / "in.safetensors"
     write_safetensors(inp, {"h_att": np.zeros((1, 2, 3), np.float32), "grad_out": np.zeros((1, 2, 3), np.float32)})
     quovla.require()
-    r = quovla.run("objective", "--input", str(inp), "--output", str(tmp_path / "o.safetensors"))
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        # quovla.run() fails the test on a non-zero exit; here exit 1 is the expectation.
+        return subprocess.run([str(quovla.path), *args], capture_output=True, text=True, timeout=60, check=False)
+
+    r = run("objective", "--input", str(inp), "--output", str(tmp_path / "o.safetensors"))
     assert r.returncode == 1
     assert "v_q" in r.stderr
     assert not (tmp_path / "o.safetensors").exists()
     inp.write_bytes(b"garbage")
-    r = quovla.run("objective", "--input", str(inp), "--output", str(tmp_path / "o.safetensors"))
+    r = run("objective", "--input", str(inp), "--output", str(tmp_path / "o.safetensors"))
     assert r.returncode == 1
+    assert not (tmp_path / "o.safetensors").exists()
