@@ -12,6 +12,7 @@ pub mod rng;
 pub use rng::Rng;
 pub mod config;
 pub mod error;
+pub mod fused;
 pub mod model;
 pub mod objective;
 pub mod ops;

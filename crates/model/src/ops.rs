@@ -4,13 +4,30 @@
 //! candle-nn's fused `softmax_last_dim`, `rms_norm`, `layer_norm`, `rope` and `sdpa` kernels
 //! have no backward implementation and silently return no gradient for their inputs; a
 //! model built on them trains only the layers after the last fused op. Everything here is
-//! composed of elementwise ops, reductions and matmuls instead.
+//! composed of elementwise ops, reductions and matmuls instead. On the CPU in f32, GELU,
+//! softmax and the two normalizations take the fused kernels of [`crate::fused`], which carry
+//! their own backward; the composed `*_composed` forms are the definition and every other
+//! device's path.
 
 use candle_core::{DType, Device, Result, Tensor, D};
 
+use crate::fused;
+
 /// `x · Wᵀ + b` for `x [.., in]`, `w [out, in]` (PyTorch's layout), `b [out]`.
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
-    let y = x.broadcast_matmul(&w.t()?)?;
+    // One `[rows, in] × [in, out]` product over all leading dims rather than a broadcast
+    // batched matmul: the weight gradient is then a single matmul, not one per batch entry
+    // followed by a sum.
+    let dims = x.dims();
+    let y = match dims.split_last() {
+        Some((&width, lead)) if lead.len() > 1 => {
+            let rows: usize = lead.iter().product();
+            let mut out_shape = lead.to_vec();
+            out_shape.push(w.dim(0)?);
+            x.reshape((rows, width))?.matmul(&w.t()?)?.reshape(out_shape)?
+        }
+        _ => x.broadcast_matmul(&w.t()?)?,
+    };
     match b {
         Some(b) => y.broadcast_add(b),
         None => Ok(y),
@@ -20,6 +37,15 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
 /// Softmax over the last axis. The max is subtracted for stability and detached: the
 /// softmax is invariant to it, so its gradient contribution is exactly zero anyway.
 pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
+    if fused::applies(x) {
+        return fused::softmax_last(x);
+    }
+    softmax_last_composed(x)
+}
+
+/// [`softmax_last`] from candle's elementwise ops: the definition, and the path on devices
+/// without a fused kernel.
+pub fn softmax_last_composed(x: &Tensor) -> Result<Tensor> {
     let max = x.max_keepdim(D::Minus1)?.detach();
     let e = x.broadcast_sub(&max)?.exp()?;
     let sum = e.sum_keepdim(D::Minus1)?;
@@ -28,6 +54,14 @@ pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
 
 /// `x / sqrt(mean(x²) + eps)` over the last axis.
 pub fn rms_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
+    if fused::applies(x) {
+        return fused::rms_normalize(x, eps);
+    }
+    rms_normalize_composed(x, eps)
+}
+
+/// [`rms_normalize`] from candle's elementwise ops.
+pub fn rms_normalize_composed(x: &Tensor, eps: f64) -> Result<Tensor> {
     let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
     x.broadcast_div(&(ms + eps)?.sqrt()?)
 }
@@ -39,17 +73,35 @@ pub fn gemma_rms_norm(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
 
 /// LayerNorm over the last axis with gain and bias (population variance, as PyTorch).
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    layer_normalize(x, eps)?.broadcast_mul(w)?.broadcast_add(b)
+}
+
+/// `(x − mean) / sqrt(var + eps)` over the last axis: LayerNorm without gain and bias.
+pub fn layer_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
+    if fused::applies(x) {
+        return fused::layer_normalize(x, eps);
+    }
+    layer_normalize_composed(x, eps)
+}
+
+/// [`layer_normalize`] from candle's elementwise ops.
+pub fn layer_normalize_composed(x: &Tensor, eps: f64) -> Result<Tensor> {
     let mean = x.mean_keepdim(D::Minus1)?;
     let centred = x.broadcast_sub(&mean)?;
     let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-    centred
-        .broadcast_div(&(var + eps)?.sqrt()?)?
-        .broadcast_mul(w)?
-        .broadcast_add(b)
+    centred.broadcast_div(&(var + eps)?.sqrt()?)
 }
 
 /// The tanh approximation of GELU (`gelu_pytorch_tanh`), as Gemma and SigLIP use.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    if fused::applies(x) {
+        return fused::gelu_tanh(x);
+    }
+    gelu_tanh_composed(x)
+}
+
+/// [`gelu_tanh`] as candle's own op (whose backward is composed of elementwise ops).
+pub fn gelu_tanh_composed(x: &Tensor) -> Result<Tensor> {
     x.gelu()
 }
 

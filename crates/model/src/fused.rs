@@ -1,0 +1,379 @@
+//! CPU kernels with a hand-written backward for the ops whose composed form dominates a
+//! training step: GELU (tanh), softmax over the last axis, RMS normalization and LayerNorm's
+//! normalization.
+//!
+//! Composed from candle's elementwise ops, each of these builds five to twelve graph nodes,
+//! and candle's generic backward then allocates and sweeps memory once per node (GELU's
+//! backward alone evaluates `powf` and `tanh` again). Here each is one pass forward and one
+//! pass backward over contiguous f32 rows. The composed forms in [`crate::ops`] stay the
+//! definition: they serve every other device and dtype, and the tests hold the two to the
+//! same values and gradients.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// Whether `x` takes the fused path: f32 on the CPU.
+pub fn applies(x: &Tensor) -> bool {
+    x.device().is_cpu() && x.dtype() == DType::F32
+}
+
+/// Elements per parallel task: small tensors stay on one thread (the pool's wake-up costs
+/// more than the work).
+const PAR_ELEMENTS: usize = 1 << 14;
+
+/// The contiguous f32 slice a layout describes, or an error naming the op.
+fn slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &'static str) -> Result<&'a [f32]> {
+    let data = storage.as_slice::<f32>()?;
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("{op}: input is not contiguous"),
+    }
+}
+
+/// Runs `f(row_in, row_out)` over rows of `width`, in parallel when the tensor is large.
+fn rows_map(input: &[f32], width: usize, f: impl Fn(&[f32], &mut [f32]) + Sync) -> Vec<f32> {
+    let mut out = vec![0f32; input.len()];
+    if width == 0 {
+        return out;
+    }
+    if input.len() >= PAR_ELEMENTS {
+        let rows_per_task = (PAR_ELEMENTS / width).max(1);
+        out.par_chunks_mut(rows_per_task * width)
+            .zip(input.par_chunks(rows_per_task * width))
+            .for_each(|(o, i)| {
+                for (o, i) in o.chunks_mut(width).zip(i.chunks(width)) {
+                    f(i, o);
+                }
+            });
+    } else {
+        for (o, i) in out.chunks_mut(width).zip(input.chunks(width)) {
+            f(i, o);
+        }
+    }
+    out
+}
+
+/// Like [`rows_map`] over two inputs of the same shape.
+fn rows_map2(
+    a: &[f32],
+    b: &[f32],
+    width: usize,
+    f: impl Fn(&[f32], &[f32], &mut [f32]) + Sync,
+) -> Vec<f32> {
+    let mut out = vec![0f32; a.len()];
+    if width == 0 {
+        return out;
+    }
+    if a.len() >= PAR_ELEMENTS {
+        let rows_per_task = (PAR_ELEMENTS / width).max(1);
+        let n = rows_per_task * width;
+        out.par_chunks_mut(n)
+            .zip(a.par_chunks(n).zip(b.par_chunks(n)))
+            .for_each(|(o, (a, b))| {
+                for ((o, a), b) in o
+                    .chunks_mut(width)
+                    .zip(a.chunks(width))
+                    .zip(b.chunks(width))
+                {
+                    f(a, b, o);
+                }
+            });
+    } else {
+        for ((o, a), b) in out
+            .chunks_mut(width)
+            .zip(a.chunks(width))
+            .zip(b.chunks(width))
+        {
+            f(a, b, o);
+        }
+    }
+    out
+}
+
+/// The last dimension of a layout (1 for a scalar).
+fn last_dim(layout: &Layout) -> usize {
+    layout.dims().last().copied().unwrap_or(1)
+}
+
+/// A unary row kernel: forward `fwd(x_row, y_row)`, backward through `Grad`.
+fn unary_fwd(
+    storage: &CpuStorage,
+    layout: &Layout,
+    op: &'static str,
+    width: usize,
+    f: impl Fn(&[f32], &mut [f32]) + Sync,
+) -> Result<(CpuStorage, Shape)> {
+    let x = slice(storage, layout, op)?;
+    Ok((
+        CpuStorage::F32(rows_map(x, width, f)),
+        layout.shape().clone(),
+    ))
+}
+
+/// A binary row kernel (used by the backward passes: `(saved, grad) → grad of input`).
+fn binary_fwd(
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+    op: &'static str,
+    width: usize,
+    f: impl Fn(&[f32], &[f32], &mut [f32]) + Sync,
+) -> Result<(CpuStorage, Shape)> {
+    if l1.shape() != l2.shape() {
+        candle_core::bail!("{op}: shapes {:?} and {:?} differ", l1.shape(), l2.shape());
+    }
+    let a = slice(s1, l1, op)?;
+    let b = slice(s2, l2, op)?;
+    Ok((
+        CpuStorage::F32(rows_map2(a, b, width, f)),
+        l1.shape().clone(),
+    ))
+}
+
+// ---------------------------------------------------------------------------------------
+// GELU, tanh approximation
+
+const GELU_K: f32 = 0.797_884_6; // sqrt(2/π)
+const GELU_C: f32 = 0.044_715;
+
+/// `tanh(u)` as `1 − 2 / (e^(2u) + 1)`: libm's `tanhf` costs several times `expf`, and the
+/// absolute error here (≤ 2·10⁻⁷) is below what GELU's `0.5·x·(1 + t)` can show in f32.
+/// Saturates to ±1 without NaN (e^(2u) = ∞ gives 1, 0 gives −1).
+#[inline]
+fn tanh_via_exp(u: f32) -> f32 {
+    1.0 - 2.0 / ((2.0 * u).exp() + 1.0)
+}
+
+struct GeluTanh;
+struct GeluTanhGrad;
+
+impl CustomOp1 for GeluTanh {
+    fn name(&self) -> &'static str {
+        "quovla-gelu-tanh"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        unary_fwd(s, l, self.name(), PAR_ELEMENTS, |x, y| {
+            for (y, &x) in y.iter_mut().zip(x) {
+                let t = tanh_via_exp(GELU_K * (x + GELU_C * x * x * x));
+                *y = 0.5 * x * (1.0 + t);
+            }
+        })
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(
+            arg.apply_op2_no_bwd(&grad.contiguous()?, &GeluTanhGrad)?,
+        ))
+    }
+}
+
+impl CustomOp2 for GeluTanhGrad {
+    fn name(&self) -> &'static str {
+        "quovla-gelu-tanh-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        binary_fwd(s1, l1, s2, l2, self.name(), PAR_ELEMENTS, |x, g, dx| {
+            for ((dx, &x), &g) in dx.iter_mut().zip(x).zip(g) {
+                let x2 = x * x;
+                let t = tanh_via_exp(GELU_K * (x + GELU_C * x2 * x));
+                let dt = (1.0 - t * t) * GELU_K * (1.0 + 3.0 * GELU_C * x2);
+                *dx = g * (0.5 * (1.0 + t) + 0.5 * x * dt);
+            }
+        })
+    }
+}
+
+/// GELU with the tanh approximation, fused (`x` f32 on the CPU).
+pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(GeluTanh)
+}
+
+// ---------------------------------------------------------------------------------------
+// Softmax over the last axis
+
+struct SoftmaxLast;
+struct SoftmaxLastGrad;
+
+impl CustomOp1 for SoftmaxLast {
+    fn name(&self) -> &'static str {
+        "quovla-softmax-last"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        unary_fwd(s, l, self.name(), last_dim(l), |x, y| {
+            let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0f32;
+            for (y, &x) in y.iter_mut().zip(x) {
+                *y = (x - max).exp();
+                sum += *y;
+            }
+            let inv = 1.0 / sum;
+            for y in y.iter_mut() {
+                *y *= inv;
+            }
+        })
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        // dx = y ⊙ (g − Σ g·y): needs the output, not the input.
+        Ok(Some(
+            res.apply_op2_no_bwd(&grad.contiguous()?, &SoftmaxLastGrad)?,
+        ))
+    }
+}
+
+impl CustomOp2 for SoftmaxLastGrad {
+    fn name(&self) -> &'static str {
+        "quovla-softmax-last-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        binary_fwd(s1, l1, s2, l2, self.name(), last_dim(l1), |y, g, dx| {
+            let dot: f32 = y.iter().zip(g).map(|(y, g)| y * g).sum();
+            for ((dx, &y), &g) in dx.iter_mut().zip(y).zip(g) {
+                *dx = y * (g - dot);
+            }
+        })
+    }
+}
+
+/// Softmax over the last axis, fused (`x` f32 on the CPU).
+pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(SoftmaxLast)
+}
+
+// ---------------------------------------------------------------------------------------
+// RMS normalization and LayerNorm's normalization (no gain, no bias)
+
+/// `x / sqrt(mean(x²) + eps)` (`centre = false`) or `(x − mean) / sqrt(var + eps)`
+/// (`centre = true`) over the last axis.
+struct Normalize {
+    eps: f32,
+    centre: bool,
+}
+
+/// The gradient of [`Normalize`]: inputs `(x, grad)`.
+struct NormalizeGrad {
+    eps: f32,
+    centre: bool,
+}
+
+/// The row's mean (0 when not centring) and `1 / sqrt(mean((x − mean)²) + eps)`.
+fn row_moments(x: &[f32], eps: f32, centre: bool) -> (f32, f32) {
+    let n = x.len().max(1) as f32;
+    let mean = if centre {
+        x.iter().sum::<f32>() / n
+    } else {
+        0.0
+    };
+    let ms = x.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    (mean, 1.0 / (ms + eps).sqrt())
+}
+
+impl CustomOp1 for Normalize {
+    fn name(&self) -> &'static str {
+        if self.centre {
+            "quovla-layer-normalize"
+        } else {
+            "quovla-rms-normalize"
+        }
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (eps, centre) = (self.eps, self.centre);
+        unary_fwd(s, l, self.name(), last_dim(l), move |x, y| {
+            let (mean, r) = row_moments(x, eps, centre);
+            for (y, &x) in y.iter_mut().zip(x) {
+                *y = (x - mean) * r;
+            }
+        })
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let op = NormalizeGrad {
+            eps: self.eps,
+            centre: self.centre,
+        };
+        Ok(Some(arg.apply_op2_no_bwd(&grad.contiguous()?, &op)?))
+    }
+}
+
+impl CustomOp2 for NormalizeGrad {
+    fn name(&self) -> &'static str {
+        if self.centre {
+            "quovla-layer-normalize-grad"
+        } else {
+            "quovla-rms-normalize-grad"
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (eps, centre) = (self.eps, self.centre);
+        binary_fwd(
+            s1,
+            l1,
+            s2,
+            l2,
+            self.name(),
+            last_dim(l1),
+            move |x, g, dx| {
+                // y = (x − μ)·r: dx = r·(g − mean(g)·[centre] − y·mean(g·y)).
+                let n = x.len().max(1) as f32;
+                let (mean, r) = row_moments(x, eps, centre);
+                let g_mean = if centre {
+                    g.iter().sum::<f32>() / n
+                } else {
+                    0.0
+                };
+                let gy_mean = x
+                    .iter()
+                    .zip(g)
+                    .map(|(&x, &g)| g * (x - mean) * r)
+                    .sum::<f32>()
+                    / n;
+                for ((dx, &x), &g) in dx.iter_mut().zip(x).zip(g) {
+                    let y = (x - mean) * r;
+                    *dx = r * (g - g_mean - y * gy_mean);
+                }
+            },
+        )
+    }
+}
+
+/// `x / sqrt(mean(x²) + eps)` over the last axis, fused (`x` f32 on the CPU).
+pub fn rms_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Normalize {
+        eps: eps as f32,
+        centre: false,
+    })
+}
+
+/// `(x − mean) / sqrt(var + eps)` over the last axis (population variance), fused (`x` f32
+/// on the CPU).
+pub fn layer_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Normalize {
+        eps: eps as f32,
+        centre: true,
+    })
+}
