@@ -1,5 +1,6 @@
 //! The fused CPU kernels against their composed definitions: same values, same gradients,
 //! on odd widths, several rows, inputs that are not contiguous, and masked softmax rows.
+#![allow(clippy::unwrap_used)]
 
 use candle_core::{Device, Tensor, Var, D};
 use quovla_model::{fused, ops, Rng};
