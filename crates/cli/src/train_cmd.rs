@@ -153,13 +153,16 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
             summary.steps, summary.seconds
         )?;
         if let Some(v) = &summary.validation {
+            let ratio = v.baseline_mse / v.action_mse.max(1e-12);
+            let verdict = if ratio >= 1.0 {
+                format!("{ratio:.1}× below the baseline")
+            } else {
+                format!("{:.1}× above the baseline", 1.0 / ratio.max(1e-12))
+            };
             writeln!(
                 out,
-                "validation action MSE {:.5} vs mean-action baseline {:.5} ({:.1}× lower), flow loss {:.4}",
-                v.action_mse,
-                v.baseline_mse,
-                v.baseline_mse / v.action_mse.max(1e-12),
-                v.flow_loss
+                "validation action MSE {:.5} vs mean-action baseline {:.5} ({verdict}), flow loss {:.4}",
+                v.action_mse, v.baseline_mse, v.flow_loss
             )?;
         }
         if let Some(c) = &summary.checkpoint {

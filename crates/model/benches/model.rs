@@ -48,6 +48,7 @@ fn batch(model: &QuoVla, b: usize) -> Result<(TrainInput, FlowNoise), Box<dyn st
                 images,
                 image_masks: vec![vec![true; b]; 2],
                 tokens,
+                state: None,
             },
             actions,
             real_action_dims: 7,

@@ -123,6 +123,12 @@ pub struct ModelConfig {
     pub action_dim: usize,
     /// Prompt tokens (padded/truncated to this many).
     pub max_token_len: usize,
+    /// The continuous, normalized state also conditions the action expert: projected by
+    /// `quovla.state_proj` to the expert's width and added to the time conditioning that
+    /// drives every adaRMS, in addition to whatever the prompt carries. Off in both presets
+    /// (π0.5 reads the state from the prompt's bins only); DESIGN §11.
+    #[serde(default)]
+    pub state_cond: bool,
     /// RMSNorm epsilon of both Gemmas.
     pub rms_eps: f64,
     /// LayerNorm epsilon of SigLIP and the quotient block.
@@ -183,6 +189,7 @@ impl ModelConfig {
             horizon: 50,
             action_dim: 32,
             max_token_len: 96,
+            state_cond: false,
             rms_eps: 1e-6,
             ln_eps: 1e-6,
             rope_theta: 10_000.0,
@@ -231,6 +238,7 @@ impl ModelConfig {
             horizon: 50,
             action_dim: 32,
             max_token_len: 200,
+            state_cond: false,
             rms_eps: 1e-6,
             ln_eps: 1e-6,
             rope_theta: 10_000.0,
@@ -366,6 +374,10 @@ impl ModelConfig {
         s.linear("action_out_proj", e.width, self.action_dim, true);
         s.linear("time_mlp_in", e.width, e.width, true);
         s.linear("time_mlp_out", e.width, e.width, true);
+
+        if self.state_cond {
+            s.linear("quovla.state_proj", self.action_dim, self.expert.width, true);
+        }
 
         let q = &self.quotient;
         if q.enabled {

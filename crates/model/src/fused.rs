@@ -1,6 +1,6 @@
 //! CPU kernels with a hand-written backward for the ops whose composed form dominates a
-//! training step: GELU (tanh), softmax over the last axis, RMS normalization and LayerNorm's
-//! normalization.
+//! training step: GELU (tanh), softmax over the last axis, RMS normalization, LayerNorm's
+//! normalization and the rotary embedding.
 //!
 //! Composed from candle's elementwise ops, each of these builds five to twelve graph nodes,
 //! and candle's generic backward then allocates and sweeps memory once per node (GELU's
@@ -375,5 +375,91 @@ pub fn layer_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Normalize {
         eps: eps as f32,
         centre: true,
+    })
+}
+
+// ---------------------------------------------------------------------------------------
+// Rotary embedding
+
+/// `y = x·cos + rotate_half(x)·sin` over `x [B, H, L, hd]` with tables `[B, 1, L, hd]`
+/// (`inverse = false`), or its transpose `gᵀ`-side map (`inverse = true`), which is the
+/// backward: `dx[j] = g[j]·cos[j] + (g·sin)[j + hd/2]` for `j < hd/2`,
+/// `g[j]·cos[j] − (g·sin)[j − hd/2]` above.
+struct Rope {
+    cos: Vec<f32>,
+    sin: Vec<f32>,
+    inverse: bool,
+}
+
+impl Rope {
+    fn run(&self, x: &[f32], dims: &[usize]) -> Result<Vec<f32>> {
+        let &[b, h, l, hd] = dims else {
+            candle_core::bail!("rope: expected [B, H, L, hd], got {dims:?}");
+        };
+        if self.cos.len() != b * l * hd || self.sin.len() != b * l * hd || hd % 2 != 0 {
+            candle_core::bail!("rope: tables do not match {dims:?}");
+        }
+        let half = hd / 2;
+        let row = |r: usize, x: &[f32], y: &mut [f32]| {
+            let t = ((r / (h * l)) * l + r % l) * hd;
+            let (c, s) = (&self.cos[t..t + hd], &self.sin[t..t + hd]);
+            for j in 0..half {
+                if self.inverse {
+                    y[j] = x[j] * c[j] + x[j + half] * s[j + half];
+                    y[j + half] = x[j + half] * c[j + half] - x[j] * s[j];
+                } else {
+                    y[j] = x[j] * c[j] - x[j + half] * s[j];
+                    y[j + half] = x[j + half] * c[j + half] + x[j] * s[j + half];
+                }
+            }
+        };
+        let mut out = vec![0f32; x.len()];
+        let rows_per_task = (PAR_ELEMENTS / hd.max(1)).max(1);
+        out.par_chunks_mut(rows_per_task * hd)
+            .zip(x.par_chunks(rows_per_task * hd))
+            .enumerate()
+            .for_each(|(task, (o, i))| {
+                for (k, (o, i)) in o.chunks_mut(hd).zip(i.chunks(hd)).enumerate() {
+                    row(task * rows_per_task + k, i, o);
+                }
+            });
+        Ok(out)
+    }
+}
+
+impl CustomOp1 for Rope {
+    fn name(&self) -> &'static str {
+        if self.inverse {
+            "quovla-rope-transpose"
+        } else {
+            "quovla-rope"
+        }
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s, l, self.name())?;
+        Ok((CpuStorage::F32(self.run(x, l.dims())?), l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let transpose = Rope {
+            cos: self.cos.clone(),
+            sin: self.sin.clone(),
+            inverse: !self.inverse,
+        };
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&transpose)?))
+    }
+}
+
+/// Rotary embedding of `x [B, H, L, hd]` with constant tables `cos`, `sin` `[B, 1, L, hd]`
+/// (half-split layout), fused (`x` f32 on the CPU).
+pub fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    let table = |t: &Tensor| -> Result<Vec<f32>> {
+        t.detach().flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()
+    };
+    x.contiguous()?.apply_op1(Rope {
+        cos: table(cos)?,
+        sin: table(sin)?,
+        inverse: false,
     })
 }

@@ -26,6 +26,9 @@ pub struct PrefixInput {
     pub image_masks: Vec<Vec<bool>>,
     /// Per sample, the tokenized prompt (all the same length).
     pub tokens: Vec<Tokens>,
+    /// `[B, D]` normalized, zero-padded state: required by a model with
+    /// [`ModelConfig::state_cond`], ignored otherwise.
+    pub state: Option<Tensor>,
 }
 
 /// The VLM's output for a batch.
@@ -37,6 +40,9 @@ pub struct Prefix {
     pub valid: Vec<Vec<bool>>,
     /// Per sample, the RoPE position of each prefix token (`cumsum(valid) − 1`).
     pub positions: Vec<Vec<i64>>,
+    /// `quovla.state_proj · state`, `[B, expert width]`, for a model with
+    /// [`ModelConfig::state_cond`].
+    pub state_cond: Option<Tensor>,
 }
 
 impl Prefix {
@@ -81,6 +87,7 @@ pub struct ExpertContext {
     kv: Vec<(Tensor, Tensor)>,
     mask: Tensor,
     action_positions: Vec<Vec<i64>>,
+    state_cond: Option<Tensor>,
 }
 
 /// A training batch as the model consumes it.
@@ -322,6 +329,21 @@ impl QuoVla {
                 }
             }
         }
+        let state_cond = if self.config.state_cond {
+            let state = input.state.as_ref().ok_or_else(|| {
+                ModelError::Input("this model is conditioned on the state: no state given".into())
+            })?;
+            if state.dims() != [b, self.config.action_dim] {
+                return Err(ModelError::Input(format!(
+                    "state {:?}, expected [{b}, {}]",
+                    state.dims(),
+                    self.config.action_dim
+                )));
+            }
+            Some(self.lin(state, "quovla.state_proj", true)?)
+        } else {
+            None
+        };
         let ids: Vec<Vec<u32>> = input.tokens.iter().map(|t| t.ids.clone()).collect();
         if ids.iter().any(|r| r.len() != ids[0].len()) {
             return Err(ModelError::Input(
@@ -349,6 +371,7 @@ impl QuoVla {
             hidden: Tensor::zeros(1, DType::F32, &self.device)?,
             valid,
             positions,
+            state_cond,
         };
         let mask = prefix.key_mask(0, &self.device)?;
         let hidden = self.vlm_decoder(&x, &prefix.positions, &mask)?;
@@ -484,6 +507,7 @@ impl QuoVla {
             kv,
             mask: prefix.key_mask(t, &self.device)?,
             action_positions,
+            state_cond: prefix.state_cond.clone(),
         })
     }
 
@@ -513,7 +537,10 @@ impl QuoVla {
     /// The action expert: velocity `v [B, T, D]` for noisy actions `x_τ [B, T, D]` at times τ.
     pub fn velocity(&self, ctx: &ExpertContext, x_t: &Tensor, tau: &[f32]) -> Result<Tensor> {
         let e = &self.config.expert;
-        let cond = self.time_cond(tau)?;
+        let cond = match &ctx.state_cond {
+            Some(s) => (self.time_cond(tau)? + s)?,
+            None => self.time_cond(tau)?,
+        };
         let mut x = self.lin(x_t, "action_in_proj", true)?;
         let (cos, sin) = ops::rope_tables(
             &ctx.action_positions,

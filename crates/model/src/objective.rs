@@ -104,12 +104,14 @@ pub fn objective(
                 )));
             }
             let cr = temporal_complexity(&standardize(v_r)?, config.lambda1, config.lambda2)?;
-            let hinge = (&cq - &cr)?.relu()?;
+            // max(d, 0) as d·[d > 0] with a constant mask: where C(N(v_q)) ties C(N(v_r))
+            // (a fresh model whose two branches agree) the gradient is 0, as PyTorch's and
+            // JAX's relu give; candle's relu passes slope 1 at 0.
+            let d = (&cq - &cr)?;
+            let mask = d.gt(0.0)?.to_dtype(d.dtype())?;
+            let hinge = (&d * &mask)?;
             let l_tc = hinge.mean_all()?;
-            let active = (&cq - &cr)?
-                .gt(0.0)?
-                .to_dtype(candle_core::DType::F32)?
-                .mean_all()?;
+            let active = mask.mean_all()?;
             metrics.c_r = Some(ops::scalar(&cr.mean_all()?)?);
             metrics.l_tc = ops::scalar(&l_tc)?;
             metrics.hinge_active = ops::scalar(&active)?;
@@ -225,6 +227,34 @@ mod tests {
         close(m.l_tc, hinge);
         close(m.hinge_active, active);
         close(m.loss, lq + 0.3 * hinge);
+    }
+
+    #[test]
+    fn a_tied_hinge_has_zero_gradient() {
+        // v_r a detached copy of v_q: C(N(v_q)) = C(N(v_r)) exactly, so the hinge sits at its
+        // kink and must contribute nothing (PyTorch's and JAX's relu give 0 there).
+        let d = Device::Cpu;
+        let mut rng = crate::Rng::new(4);
+        let vq = Var::from_vec(rng.normal_vec(2 * 6 * 3, 1.0), (2, 6, 3), &d).unwrap();
+        let vr = vq.as_tensor().detach().copy().unwrap();
+        let u = Tensor::from_vec(rng.normal_vec(2 * 6 * 3, 1.0), (2, 6, 3), &d).unwrap();
+        let with = ObjectiveConfig {
+            dual_branch: true,
+            lambda_tc: 0.3,
+            ..Default::default()
+        };
+        let without = ObjectiveConfig {
+            dual_branch: false,
+            ..with.clone()
+        };
+        let out = objective(vq.as_tensor(), Some(&vr), &u, &with).unwrap();
+        assert_eq!(out.metrics.hinge_active, 0.0);
+        let g_with = out.loss.backward().unwrap();
+        let plain = objective(vq.as_tensor(), None, &u, &without).unwrap();
+        let g_without = plain.loss.backward().unwrap();
+        let a = g_with.get(vq.as_tensor()).unwrap().flatten_all().unwrap();
+        let b = g_without.get(vq.as_tensor()).unwrap().flatten_all().unwrap();
+        assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
     }
 
     #[test]

@@ -5,7 +5,7 @@
 //! have no backward implementation and silently return no gradient for their inputs; a
 //! model built on them trains only the layers after the last fused op. Everything here is
 //! composed of elementwise ops, reductions and matmuls instead. On the CPU in f32, GELU,
-//! softmax and the two normalizations take the fused kernels of [`crate::fused`], which carry
+//! softmax, the two normalizations and RoPE take the fused kernels of [`crate::fused`], which carry
 //! their own backward; the composed `*_composed` forms are the definition and every other
 //! device's path.
 
@@ -152,6 +152,18 @@ pub fn rope_tables(
 
 /// Applies rotary embeddings to `x [B, H, L, head_dim]`: `x·cos + rotate_half(x)·sin`.
 pub fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    let per_sample_tables = match x.dims() {
+        &[b, _, l, hd] => cos.dims() == [b, 1, l, hd] && sin.dims() == [b, 1, l, hd],
+        _ => false,
+    };
+    if fused::applies(x) && per_sample_tables {
+        return fused::apply_rope(x, cos, sin);
+    }
+    apply_rope_composed(x, cos, sin)
+}
+
+/// [`apply_rope`] from candle's ops.
+pub fn apply_rope_composed(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
     let hd = x.dim(D::Minus1)?;
     let half = hd / 2;
     let x1 = x.narrow(D::Minus1, 0, half)?;

@@ -331,6 +331,7 @@ fn bidirectional_prefix_matches_siglip_projector_gemma() {
             images: cams.to_vec(),
             image_masks: vec![vec![true; b]; 2],
             tokens: tokens.clone(),
+            state: None,
         };
         let ours = m.prefix(&input).unwrap();
 

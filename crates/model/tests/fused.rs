@@ -153,3 +153,31 @@ fn only_cpu_f32_takes_the_fused_path() {
         &x.to_dtype(candle_core::DType::F64).unwrap()
     ));
 }
+
+#[test]
+fn rope_matches_composed() {
+    let d = Device::Cpu;
+    let (b, h, l, hd) = (2, 3, 5, 8);
+    let positions: Vec<Vec<i64>> = vec![(0..l as i64).collect(), (3..3 + l as i64).collect()];
+    let (cos, sin) = ops::rope_tables(&positions, hd, 10_000.0, &d).unwrap();
+    let x = Tensor::from_vec(Rng::new(5).normal_vec(b * h * l * hd, 1.0), (b, h, l, hd), &d)
+        .unwrap();
+    let run = |f: &dyn Fn(&Tensor) -> Tensor| {
+        let var = Var::from_tensor(&x).unwrap();
+        let y = f(var.as_tensor());
+        let w = Tensor::from_vec(Rng::new(6).normal_vec(y.elem_count(), 1.0), y.shape(), &d)
+            .unwrap();
+        let g = (&y * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        (y, g.get(var.as_tensor()).unwrap().clone())
+    };
+    let (yf, gf) = run(&|x| fused::apply_rope(x, &cos, &sin).unwrap());
+    let (yc, gc) = run(&|x| ops::apply_rope_composed(x, &cos, &sin).unwrap());
+    assert!(max_rel_diff(&yf, &yc) < 1e-6);
+    assert!(max_rel_diff(&gf, &gc) < 1e-6);
+    // The dispatcher takes the fused path for per-sample tables and the composed one for a
+    // table broadcast over the batch.
+    let (c1, s1) = ops::rope_tables(&positions[..1], hd, 10_000.0, &d).unwrap();
+    let broadcast = ops::apply_rope(&x, &c1, &s1).unwrap();
+    let reference = ops::apply_rope_composed(&x, &c1, &s1).unwrap();
+    assert!(max_rel_diff(&broadcast, &reference) < 1e-6);
+}

@@ -54,6 +54,14 @@ fn batch(model: &QuoVla, b: usize, seed: u64) -> (TrainInput, FlowNoise) {
                 images,
                 image_masks,
                 tokens,
+                state: Some(
+                    Tensor::from_vec(
+                        rng.normal_vec(b * c.action_dim, 0.5),
+                        (b, c.action_dim),
+                        &d,
+                    )
+                    .unwrap(),
+                ),
             },
             actions,
             real_action_dims: 7,
@@ -142,7 +150,9 @@ fn every_parameter_learns_under_each_ablation() {
     two.quotient.bits = 4;
     let mut none = ModelConfig::tiny();
     none.quotient.enabled = false;
-    for c in [standard, two, none] {
+    let mut state_cond = ModelConfig::tiny();
+    state_cond.state_cond = true;
+    for c in [standard, two, none, state_cond] {
         assert_every_parameter_learns(&perturbed(c), &ObjectiveConfig::default());
     }
     let no_dual = ObjectiveConfig {
@@ -313,4 +323,38 @@ fn gradient_descent_on_one_batch_lowers_the_loss() {
         .l_q;
     assert!(last < 0.8 * first, "L_q {first} → {last}");
     let _ = DType::F32;
+}
+
+#[test]
+fn a_state_conditioned_model_needs_the_state() {
+    let mut c = ModelConfig::tiny();
+    c.state_cond = true;
+    let model = QuoVla::new(c, 3, &Device::Cpu).unwrap();
+    let (mut input, flow) = batch(&model, 2, 8);
+    assert!(model.loss(&input, &flow, &ObjectiveConfig::default()).is_ok());
+    input.prefix.state = Some(Tensor::zeros((2, 5), DType::F32, &Device::Cpu).unwrap());
+    let err = model.loss(&input, &flow, &ObjectiveConfig::default());
+    assert!(err.unwrap_err().to_string().contains("state"));
+    input.prefix.state = None;
+    let err = model.loss(&input, &flow, &ObjectiveConfig::default());
+    assert!(err.unwrap_err().to_string().contains("no state given"));
+}
+
+#[test]
+fn sampled_actions_depend_on_the_observation() {
+    let mut c = ModelConfig::tiny();
+    c.state_cond = true;
+    let model = perturbed(c);
+    let (input, _) = batch(&model, 2, 8);
+    let (other, _) = batch(&model, 2, 9);
+    let noise = Tensor::from_vec(
+        Rng::new(1).normal_vec(2 * 50 * 32, 1.0),
+        (2, 50, 32),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let a = model.sample_actions(&input.prefix, &noise, 4).unwrap();
+    let b = model.sample_actions(&other.prefix, &noise, 4).unwrap();
+    let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(diff > 1e-3, "the observation changes the sample by {diff}");
 }

@@ -117,6 +117,15 @@ pub struct TrainConfig {
     /// `pi05` (default) or `plain`.
     #[serde(default)]
     pub prompt_format: PromptFormat,
+    /// Also condition the action expert on the normalized state: a learned projection
+    /// (`quovla.state_proj`, fresh even with pretrained weights) added to the time
+    /// conditioning of every adaRMS; default false (π0.5 reads the state from the prompt's
+    /// bins only).
+    #[serde(default)]
+    pub state_cond: bool,
+    /// Prompt tokens per sample (padded or cut); default: the preset's (tiny 96, pi05 200).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_token_len: Option<usize>,
     /// The quotient block.
     #[serde(default)]
     pub quotient: QuotientConfig,
@@ -438,6 +447,11 @@ impl TrainConfig {
         }
         if let Some(cams) = &self.cameras {
             check_names("cameras", cams)?;
+        }
+        if let Some(n) = self.max_token_len {
+            if !(1..=4096).contains(&n) {
+                return Err(invalid("max_token_len", format!("{n}: expected 1 to 4096")));
+            }
         }
 
         let q = &self.quotient;

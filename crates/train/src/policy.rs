@@ -120,6 +120,40 @@ impl Policy {
         seed: u64,
     ) -> Result<Vec<Vec<f32>>> {
         let device = self.model.device();
+        let prefix = self.prefix_input(images, state, prompt)?;
+        let (t, d) = (self.shape.horizon, self.shape.max_dim);
+        let noise = Tensor::from_vec(
+            Rng::derive(seed, "sample").normal_vec(t * d, 1.0),
+            (1, t, d),
+            device,
+        )
+        .ctx(|| "noise".into())?;
+        let actions = self
+            .model
+            .sample_actions(&prefix, &noise, self.config.sample_steps)?;
+        let rows = actions
+            .squeeze(0)
+            .and_then(|a| a.to_vec2::<f32>())
+            .ctx(|| "reading actions".into())?;
+        rows.iter()
+            .map(|r| Ok(self.action_norm.denormalize(r)?))
+            .collect()
+    }
+
+    /// The model.
+    pub fn model(&self) -> &QuoVla {
+        &self.model
+    }
+
+    /// The model input for one observation (images as stored, the state normalized and
+    /// padded): decoded and resized images, the tokenized prompt, the state tensor.
+    pub fn prefix_input(
+        &self,
+        images: &[Option<Vec<u8>>],
+        state: &[f32],
+        prompt: &str,
+    ) -> Result<PrefixInput> {
+        let device = self.model.device();
         let side = self.config.image_size();
         if images.len() != self.shape.cameras.len() {
             return Err(Error::Options(format!(
@@ -157,28 +191,20 @@ impl Policy {
             format,
             self.model.config().max_token_len,
         )?];
+        let mut padded = vec![0f32; self.shape.max_dim];
+        for (p, &v) in padded.iter_mut().zip(state) {
+            *p = v;
+        }
         let prefix = PrefixInput {
             images: tensors,
             image_masks: masks,
             tokens,
+            state: Some(
+                Tensor::from_vec(padded, (1, self.shape.max_dim), device)
+                    .ctx(|| "state tensor".into())?,
+            ),
         };
-        let (t, d) = (self.shape.horizon, self.shape.max_dim);
-        let noise = Tensor::from_vec(
-            Rng::derive(seed, "sample").normal_vec(t * d, 1.0),
-            (1, t, d),
-            device,
-        )
-        .ctx(|| "noise".into())?;
-        let actions = self
-            .model
-            .sample_actions(&prefix, &noise, self.config.sample_steps)?;
-        let rows = actions
-            .squeeze(0)
-            .and_then(|a| a.to_vec2::<f32>())
-            .ctx(|| "reading actions".into())?;
-        rows.iter()
-            .map(|r| Ok(self.action_norm.denormalize(r)?))
-            .collect()
+        Ok(prefix)
     }
 }
 

@@ -39,6 +39,10 @@ pub fn model_config(config: &TrainConfig, shape: &DataShape) -> Result<ModelConf
     m.quotient.g_min = q.g_min;
     m.quotient.alpha_init = q.alpha_init;
     m.vision.image_size = config.image_size() as usize;
+    m.state_cond = config.state_cond;
+    if let Some(n) = config.max_token_len {
+        m.max_token_len = n;
+    }
     m.horizon = shape.horizon;
     m.action_dim = shape.max_dim;
     m.check()
@@ -92,6 +96,7 @@ pub fn model_input(
             images: batch.images.clone(),
             image_masks: batch.image_masks.clone(),
             tokens,
+            state: Some(batch.state.clone()),
         },
         actions: batch.actions.clone(),
         real_action_dims: shape.action_dim,
