@@ -22,7 +22,7 @@ WARMUP=${WARMUP:-2}
 TORCH_VENV=${TORCH_VENV:-bench/out/torch-venv}
 CARGO=${CARGO:-cargo}
 TARGET=${CARGO_TARGET_DIR:-target}
-OUT=bench/out/train
+OUT=$PWD/bench/out/train  # absolute: cargo bench runs in the crate folder
 TPY=$TORCH_VENV/bin/python
 
 log() { printf '== %s\n' "$*" >&2; }

@@ -133,6 +133,49 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
 }
 
 #[test]
+fn frozen_parameters_stay_put_and_the_state_conditions_the_expert() {
+    let root = temp("frozen");
+    let data = chunks(&root);
+    let vision = "paligemma_with_expert.paligemma.model.vision_tower.";
+    let extra = format!(
+        "state_cond = true\nprompt_format = \"plain\"\nmax_token_len = 24\nfreeze = [{vision:?}]\n"
+    );
+    let cfg = config(&root, &data, "frozen", &extra);
+    quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
+    let load = |step: &str| {
+        candle_core::safetensors::load(
+            root.join("frozen/checkpoints")
+                .join(step)
+                .join("model.safetensors"),
+            &candle_core::Device::Cpu,
+        )
+        .unwrap()
+    };
+    let (a, b) = (load("step-000002"), load("step-000004"));
+    let same = |name: &str| {
+        let (x, y) = (&a[name], &b[name]);
+        x.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+            == y.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    let frozen: Vec<&String> = a.keys().filter(|k| k.starts_with(vision)).collect();
+    assert!(!frozen.is_empty());
+    for name in frozen {
+        assert!(same(name), "{name} moved although frozen");
+    }
+    assert!(
+        !same("quovla.state_proj.weight"),
+        "the state projection trains"
+    );
+    assert!(!same("action_in_proj.weight"));
+
+    let cfg = config(&root, &data, "nope", "freeze = [\"nope.\"]\n");
+    let out = quovla(&["train", "--config", &s(&cfg), "--quiet"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nope."));
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
 fn bad_train_configs_fail_naming_the_key() {
     let root = temp("bad");
     let data = root.join("missing-dataset");

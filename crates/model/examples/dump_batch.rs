@@ -68,6 +68,7 @@ fn batch(model: &QuoVla, b: usize) -> BoxResult<(TrainInput, FlowNoise)> {
                 images,
                 image_masks: vec![vec![true; b]; 2],
                 tokens,
+                state: None,
             },
             actions,
             real_action_dims: 7,

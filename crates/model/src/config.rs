@@ -376,7 +376,12 @@ impl ModelConfig {
         s.linear("time_mlp_out", e.width, e.width, true);
 
         if self.state_cond {
-            s.linear("quovla.state_proj", self.action_dim, self.expert.width, true);
+            s.linear(
+                "quovla.state_proj",
+                self.action_dim,
+                self.expert.width,
+                true,
+            );
         }
 
         let q = &self.quotient;

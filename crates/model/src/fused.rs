@@ -455,7 +455,10 @@ impl CustomOp1 for Rope {
 /// (half-split layout), fused (`x` f32 on the CPU).
 pub fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
     let table = |t: &Tensor| -> Result<Vec<f32>> {
-        t.detach().flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()
+        t.detach()
+            .flatten_all()?
+            .to_dtype(DType::F32)?
+            .to_vec1::<f32>()
     };
     x.contiguous()?.apply_op1(Rope {
         cos: table(cos)?,

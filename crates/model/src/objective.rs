@@ -253,7 +253,11 @@ mod tests {
         let plain = objective(vq.as_tensor(), None, &u, &without).unwrap();
         let g_without = plain.loss.backward().unwrap();
         let a = g_with.get(vq.as_tensor()).unwrap().flatten_all().unwrap();
-        let b = g_without.get(vq.as_tensor()).unwrap().flatten_all().unwrap();
+        let b = g_without
+            .get(vq.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap();
         assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
     }
 

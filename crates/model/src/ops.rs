@@ -24,7 +24,9 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
             let rows: usize = lead.iter().product();
             let mut out_shape = lead.to_vec();
             out_shape.push(w.dim(0)?);
-            x.reshape((rows, width))?.matmul(&w.t()?)?.reshape(out_shape)?
+            x.reshape((rows, width))?
+                .matmul(&w.t()?)?
+                .reshape(out_shape)?
         }
         _ => x.broadcast_matmul(&w.t()?)?,
     };

@@ -160,13 +160,17 @@ fn rope_matches_composed() {
     let (b, h, l, hd) = (2, 3, 5, 8);
     let positions: Vec<Vec<i64>> = vec![(0..l as i64).collect(), (3..3 + l as i64).collect()];
     let (cos, sin) = ops::rope_tables(&positions, hd, 10_000.0, &d).unwrap();
-    let x = Tensor::from_vec(Rng::new(5).normal_vec(b * h * l * hd, 1.0), (b, h, l, hd), &d)
-        .unwrap();
+    let x = Tensor::from_vec(
+        Rng::new(5).normal_vec(b * h * l * hd, 1.0),
+        (b, h, l, hd),
+        &d,
+    )
+    .unwrap();
     let run = |f: &dyn Fn(&Tensor) -> Tensor| {
         let var = Var::from_tensor(&x).unwrap();
         let y = f(var.as_tensor());
-        let w = Tensor::from_vec(Rng::new(6).normal_vec(y.elem_count(), 1.0), y.shape(), &d)
-            .unwrap();
+        let w =
+            Tensor::from_vec(Rng::new(6).normal_vec(y.elem_count(), 1.0), y.shape(), &d).unwrap();
         let g = (&y * &w).unwrap().sum_all().unwrap().backward().unwrap();
         (y, g.get(var.as_tensor()).unwrap().clone())
     };

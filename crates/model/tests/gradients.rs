@@ -55,12 +55,8 @@ fn batch(model: &QuoVla, b: usize, seed: u64) -> (TrainInput, FlowNoise) {
                 image_masks,
                 tokens,
                 state: Some(
-                    Tensor::from_vec(
-                        rng.normal_vec(b * c.action_dim, 0.5),
-                        (b, c.action_dim),
-                        &d,
-                    )
-                    .unwrap(),
+                    Tensor::from_vec(rng.normal_vec(b * c.action_dim, 0.5), (b, c.action_dim), &d)
+                        .unwrap(),
                 ),
             },
             actions,
@@ -331,7 +327,9 @@ fn a_state_conditioned_model_needs_the_state() {
     c.state_cond = true;
     let model = QuoVla::new(c, 3, &Device::Cpu).unwrap();
     let (mut input, flow) = batch(&model, 2, 8);
-    assert!(model.loss(&input, &flow, &ObjectiveConfig::default()).is_ok());
+    assert!(model
+        .loss(&input, &flow, &ObjectiveConfig::default())
+        .is_ok());
     input.prefix.state = Some(Tensor::zeros((2, 5), DType::F32, &Device::Cpu).unwrap());
     let err = model.loss(&input, &flow, &ObjectiveConfig::default());
     assert!(err.unwrap_err().to_string().contains("state"));
@@ -355,6 +353,13 @@ fn sampled_actions_depend_on_the_observation() {
     .unwrap();
     let a = model.sample_actions(&input.prefix, &noise, 4).unwrap();
     let b = model.sample_actions(&other.prefix, &noise, 4).unwrap();
-    let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    let diff = (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
     assert!(diff > 1e-3, "the observation changes the sample by {diff}");
 }

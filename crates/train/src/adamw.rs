@@ -116,6 +116,67 @@ pub struct AdamW {
     m: Vec<Tensor>,
     v: Vec<Tensor>,
     step: u64,
+    /// Parameters left as they are (`freeze` in the train config; not part of the saved
+    /// state: the config sets it on every start).
+    frozen: std::collections::BTreeSet<String>,
+}
+
+/// One AdamW update's scalars.
+struct Coefficients {
+    clip: Option<f64>,
+    beta1: f64,
+    beta2: f64,
+    bc1: f64,
+    bc2: f64,
+    eps: f64,
+    lr: f64,
+    weight_decay: f64,
+}
+
+/// The update of one f32 CPU parameter in a single pass over `(p, g, m, v)` instead of a
+/// dozen tensor ops that each allocate and sweep the whole parameter. It performs the very
+/// f32 operations of the tensor path in the same order (candle's `affine(a, b)` is
+/// `x·a + b` with `a`, `b` cast to f32), so both give the same bits. Returns the new moments.
+fn update_in_one_pass(
+    p: &Var,
+    g: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+    c: &Coefficients,
+) -> candle_core::Result<(Tensor, Tensor)> {
+    let shape = p.shape().clone();
+    let device = p.device().clone();
+    let read = |t: &Tensor| t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>();
+    let (mut pv, gv, mut mv, mut vv) = (read(p.as_tensor())?, read(g)?, read(m)?, read(v)?);
+    if gv.len() != pv.len() || mv.len() != pv.len() || vv.len() != pv.len() {
+        candle_core::bail!("parameter, gradient and moments differ in size");
+    }
+    let f = |x: f64| x as f32;
+    let (b1, one_b1, b2, one_b2) = (f(c.beta1), f(1.0 - c.beta1), f(c.beta2), f(1.0 - c.beta2));
+    let (inv_bc1, inv_bc2, eps) = (f(1.0 / c.bc1), f(1.0 / c.bc2), f(c.eps));
+    let (keep, lr) = (f(1.0 - c.lr * c.weight_decay), f(c.lr));
+    let clip = c.clip.map(f);
+    // candle's affine, element by element (`+ 0.0` included: it turns −0 into +0).
+    let affine = |x: f32, a: f32, b: f32| x * a + b;
+    for j in 0..pv.len() {
+        let g = match clip {
+            Some(s) => affine(gv[j], s, 0.0),
+            None => gv[j],
+        };
+        let m = affine(mv[j], b1, 0.0) + affine(g, one_b1, 0.0);
+        let v = affine(vv[j], b2, 0.0) + affine(g * g, one_b2, 0.0);
+        let m_hat = affine(m, inv_bc1, 0.0);
+        let denom = affine(affine(v, inv_bc2, 0.0).sqrt(), 1.0, eps);
+        let update = m_hat / denom;
+        pv[j] = affine(pv[j], keep, 0.0) - affine(update, lr, 0.0);
+        mv[j] = m;
+        vv[j] = v;
+    }
+    p.set(&Tensor::from_vec(pv, shape.clone(), &device)?)?;
+    Ok((
+        Tensor::from_vec(mv, shape.clone(), &device)?,
+        Tensor::from_vec(vv, shape, &device)?,
+    ))
 }
 
 /// Parameter names must be sorted and unique, so the state file and the update order are
@@ -153,7 +214,20 @@ impl AdamW {
             m,
             v,
             step: 0,
+            frozen: Default::default(),
         })
+    }
+
+    /// Leaves these parameters (and their moments) untouched from now on; their gradients
+    /// do not count towards the clipped global norm. Unknown names are an error.
+    pub fn freeze(&mut self, names: impl IntoIterator<Item = String>) -> Result<()> {
+        for name in names {
+            if !self.names.contains(&name) {
+                return Err(Error::param(&name, "no such parameter to freeze"));
+            }
+            self.frozen.insert(name);
+        }
+        Ok(())
     }
 
     /// Updates applied so far.
@@ -209,11 +283,27 @@ impl AdamW {
         grads: &GradStore,
         lr: f64,
     ) -> Result<StepStats> {
+        self.step_with(params, grads, lr, true)
+    }
+
+    /// [`AdamW::step`]; `one_pass = false` forces the tensor-op path every device has (the
+    /// tests hold the two to the same bits).
+    fn step_with(
+        &mut self,
+        params: &[(String, Var)],
+        grads: &GradStore,
+        lr: f64,
+        one_pass: bool,
+    ) -> Result<StepStats> {
         self.check_params(params)?;
         let mut gs: Vec<Option<Tensor>> = Vec::with_capacity(params.len());
         let mut skipped = Vec::new();
         let mut sum_sq = 0f64;
         for (name, p) in params {
+            if self.frozen.contains(name) {
+                gs.push(None);
+                continue;
+            }
             match grads.get(p.as_tensor()) {
                 Some(g) => {
                     if g.dims() != p.dims() {
@@ -263,6 +353,23 @@ impl AdamW {
         for (i, ((name, p), g)) in params.iter().zip(gs).enumerate() {
             let Some(mut g) = g else { continue };
             let ctx = || format!("AdamW update of {name}");
+            let wd = if decays(name) { o.weight_decay } else { 0.0 };
+            if one_pass && p.device().is_cpu() && p.dtype() == DType::F32 {
+                let c = Coefficients {
+                    clip: scale,
+                    beta1: o.beta1,
+                    beta2: o.beta2,
+                    bc1,
+                    bc2,
+                    eps: o.eps,
+                    lr,
+                    weight_decay: wd,
+                };
+                let (m, v) = update_in_one_pass(p, &g, &self.m[i], &self.v[i], &c).ctx(ctx)?;
+                self.m[i] = m;
+                self.v[i] = v;
+                continue;
+            }
             if let Some(s) = scale {
                 g = g.affine(s, 0.0).ctx(ctx)?;
             }
@@ -279,7 +386,6 @@ impl AdamW {
                 .and_then(|x| x.affine(1.0, o.eps))
                 .ctx(ctx)?;
             let update = (m_hat / denom).ctx(ctx)?;
-            let wd = if decays(name) { o.weight_decay } else { 0.0 };
             let p32 = p.as_tensor().to_dtype(DType::F32).ctx(ctx)?;
             let new = (p32.affine(1.0 - lr * wd, 0.0).ctx(ctx)?
                 - update.affine(lr, 0.0).ctx(ctx)?)
@@ -380,6 +486,7 @@ impl AdamW {
             m,
             v,
             step,
+            frozen: Default::default(),
         })
     }
 }
@@ -662,5 +769,82 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("\"a\"") && e.contains("sorted"), "{e}");
+    }
+
+    #[test]
+    fn the_one_pass_update_equals_the_tensor_path_bit_for_bit() {
+        let dev = Device::Cpu;
+        let mut rng = quovla_model::Rng::new(3);
+        let make = |rng: &mut quovla_model::Rng| {
+            vec![
+                (
+                    "a.norm.weight".to_string(),
+                    Var::from_vec(rng.normal_vec(37, 1.0), 37, &dev).unwrap(),
+                ),
+                (
+                    "b.weight".to_string(),
+                    Var::from_vec(rng.normal_vec(6 * 5, 0.3), (6, 5), &dev).unwrap(),
+                ),
+            ]
+        };
+        let fast = make(&mut rng);
+        let mut rng2 = quovla_model::Rng::new(3);
+        let slow = make(&mut rng2);
+        let options = AdamWOptions {
+            clip_norm: Some(0.5),
+            ..AdamWOptions::default()
+        };
+        let mut of = AdamW::new(&fast, options.clone()).unwrap();
+        let mut os = AdamW::new(&slow, options).unwrap();
+        for step in 0..4 {
+            let loss = |ps: &[(String, Var)]| {
+                let x = ps[0].1.as_tensor().sqr().unwrap().sum_all().unwrap();
+                let y = ps[1].1.as_tensor().powf(3.0).unwrap().sum_all().unwrap();
+                (x + y).unwrap().backward().unwrap()
+            };
+            let lr = 1e-2 / f64::from(step + 1);
+            of.step_with(&fast, &loss(&fast), lr, true).unwrap();
+            os.step_with(&slow, &loss(&slow), lr, false).unwrap();
+            for ((_, a), (_, b)) in fast.iter().zip(&slow) {
+                let a = a
+                    .as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                let b = b
+                    .as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                assert_eq!(a, b, "step {step}");
+            }
+        }
+        for (a, b) in of.m.iter().chain(&of.v).zip(os.m.iter().chain(&os.v)) {
+            let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(a, b);
+        }
+    }
+
+    #[test]
+    fn frozen_parameters_stay_and_leave_the_norm() {
+        let dev = Device::Cpu;
+        let a = Var::new(&[1f32, 2.0], &dev).unwrap();
+        let b = Var::new(&[3f32], &dev).unwrap();
+        let params = vec![("a".to_string(), a.clone()), ("b".to_string(), b.clone())];
+        let loss = (a.as_tensor().sqr().unwrap().sum_all().unwrap()
+            + b.as_tensor().sqr().unwrap().sum_all().unwrap())
+        .unwrap();
+        let grads = loss.backward().unwrap();
+        let mut opt = AdamW::new(&params, AdamWOptions::default()).unwrap();
+        assert!(opt.freeze(["c".to_string()]).is_err());
+        opt.freeze(["b".to_string()]).unwrap();
+        let s = opt.step(&params, &grads, 0.1).unwrap();
+        assert_eq!(b.as_tensor().to_vec1::<f32>().unwrap(), vec![3.0]);
+        assert_ne!(a.as_tensor().to_vec1::<f32>().unwrap(), vec![1.0, 2.0]);
+        // Only a's gradient (2, 4) counts: √20.
+        assert!((s.grad_norm - 20f64.sqrt()).abs() < 1e-5, "{}", s.grad_norm);
     }
 }

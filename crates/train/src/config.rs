@@ -123,6 +123,10 @@ pub struct TrainConfig {
     /// bins only).
     #[serde(default)]
     pub state_cond: bool,
+    /// Parameter-name prefixes left untrained (openpi's freeze filter), e.g. the vision tower
+    /// `paligemma_with_expert.paligemma.model.vision_tower.`; each must match a parameter.
+    #[serde(default)]
+    pub freeze: Vec<String>,
     /// Prompt tokens per sample (padded or cut); default: the preset's (tiny 96, pi05 200).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_token_len: Option<usize>,
@@ -447,6 +451,14 @@ impl TrainConfig {
         }
         if let Some(cams) = &self.cameras {
             check_names("cameras", cams)?;
+        }
+        for (i, prefix) in self.freeze.iter().enumerate() {
+            if prefix.trim().is_empty() {
+                return Err(invalid(
+                    format!("freeze[{i}]"),
+                    "a prefix must not be empty",
+                ));
+            }
         }
         if let Some(n) = self.max_token_len {
             if !(1..=4096).contains(&n) {

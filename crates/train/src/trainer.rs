@@ -252,6 +252,22 @@ pub fn train(
             )
         }
     };
+    let mut frozen = Vec::new();
+    for prefix in &config.freeze {
+        let before = frozen.len();
+        frozen.extend(
+            params
+                .iter()
+                .filter(|(name, _)| name.starts_with(prefix.as_str()))
+                .map(|(name, _)| name.clone()),
+        );
+        if frozen.len() == before {
+            return Err(Error::Options(format!(
+                "freeze: {prefix:?} matches no parameter of this model"
+            )));
+        }
+    }
+    optimizer.freeze(frozen)?;
     let mut loader = TrainLoader::new(&dataset, loader_options.clone(), loader_state, device)?;
     let schedule = Schedule::new(&config.optimizer, &config.schedule);
     let total = options
