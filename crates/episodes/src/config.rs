@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::ConfigError;
 use crate::select::{FieldSel, PartSel};
 use crate::time::secs_to_ns;
-use crate::toml_location::{key_at, line_col, locate};
+use crate::toml_location::{locate, parse_error};
 
 /// Where a stream's time comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
@@ -583,22 +583,8 @@ impl Features {
 impl ConvertConfig {
     /// Parses and validates TOML text; `source_name` is what errors call it (a path).
     pub fn from_toml_str(text: &str, source_name: &str) -> Result<ConvertConfig, ConfigError> {
-        let spec: ConfigSpec = toml::from_str(text).map_err(|e| {
-            let (line, column) = e.span().map(|s| line_col(text, s.start)).unwrap_or((1, 1));
-            let message = e.message().trim_end();
-            // toml names an unknown or missing key but not the key whose value has the wrong
-            // type: prefix the key path found at the error's place.
-            let message = match e.span().and_then(|s| key_at(text, s.start)) {
-                Some(key) if !key.is_empty() => format!("`{key}`: {message}"),
-                _ => message.to_owned(),
-            };
-            ConfigError::Parse {
-                source_name: source_name.to_owned(),
-                line,
-                column,
-                message,
-            }
-        })?;
+        let spec: ConfigSpec =
+            toml::from_str(text).map_err(|e| parse_error(text, source_name, &e))?;
         Self::build(spec, source_name, Some(text))
     }
 

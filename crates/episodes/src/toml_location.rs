@@ -1,6 +1,27 @@
 //! Where a key of a TOML config is: the line of a dotted key path (`cameras[1].resize.width`)
-//! and the key path at a byte offset, so config errors can name both. Shared by the convert
-//! config and the train config.
+//! and the key path at a byte offset, so config errors (parse errors too) can name both.
+//! Shared by the convert config and the train config.
+
+use crate::error::ConfigError;
+
+/// A toml parse error as a [`ConfigError::Parse`] with line, column and, where toml did not
+/// name it, the key at the error's place.
+pub fn parse_error(text: &str, source_name: &str, e: &toml::de::Error) -> ConfigError {
+    let (line, column) = e.span().map(|s| line_col(text, s.start)).unwrap_or((1, 1));
+    let message = e.message().trim_end();
+    // toml names an unknown or missing key but not the key whose value has the wrong type:
+    // prefix the key path found at the error's place.
+    let message = match e.span().and_then(|s| key_at(text, s.start)) {
+        Some(key) if !key.is_empty() => format!("`{key}`: {message}"),
+        _ => message.to_owned(),
+    };
+    ConfigError::Parse {
+        source_name: source_name.to_owned(),
+        line,
+        column,
+        message,
+    }
+}
 
 /// 1-based line and column of a byte offset.
 pub fn line_col(text: &str, offset: usize) -> (usize, usize) {

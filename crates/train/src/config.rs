@@ -16,7 +16,7 @@
 
 use std::path::{Path, PathBuf};
 
-use quovla_episodes::toml_location::{key_at, line_col, locate};
+use quovla_episodes::toml_location::{locate, parse_error};
 use serde::{Deserialize, Serialize};
 
 /// Why a config could not be loaded: the convert config's error type (file, line, key path).
@@ -370,22 +370,8 @@ impl Default for ValidationConfig {
 impl TrainConfig {
     /// Parses and validates TOML text; `source_name` is what errors call it (a path).
     pub fn from_toml_str(text: &str, source_name: &str) -> Result<TrainConfig, ConfigError> {
-        let config: TrainConfig = toml::from_str(text).map_err(|e| {
-            let (line, column) = e.span().map(|s| line_col(text, s.start)).unwrap_or((1, 1));
-            let message = e.message().trim_end();
-            // toml names an unknown or missing key but not the key whose value has the wrong
-            // type: prefix the key path found at the error's place.
-            let message = match e.span().and_then(|s| key_at(text, s.start)) {
-                Some(key) if !key.is_empty() => format!("`{key}`: {message}"),
-                _ => message.to_owned(),
-            };
-            ConfigError::Parse {
-                source_name: source_name.to_owned(),
-                line,
-                column,
-                message,
-            }
-        })?;
+        let config: TrainConfig =
+            toml::from_str(text).map_err(|e| parse_error(text, source_name, &e))?;
         config
             .check()
             .map_err(|(key, message)| ConfigError::Invalid {
