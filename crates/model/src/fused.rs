@@ -9,7 +9,9 @@
 //! definition: they serve every other device and dtype, and the tests hold the two to the
 //! same values and gradients.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
+};
 use rayon::prelude::*;
 
 /// Whether `x` takes the fused path: f32 on the CPU.
@@ -382,29 +384,50 @@ pub fn layer_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
 // Rotary embedding
 
 /// `y = x·cos + rotate_half(x)·sin` over `x [B, H, L, hd]` with tables `[B, 1, L, hd]`
-/// (`inverse = false`), or its transpose `gᵀ`-side map (`inverse = true`), which is the
-/// backward: `dx[j] = g[j]·cos[j] + (g·sin)[j + hd/2]` for `j < hd/2`,
-/// `g[j]·cos[j] − (g·sin)[j − hd/2]` above.
+/// (`inverse = false`), or its transpose (`inverse = true`), which is the backward:
+/// `dx[j] = g[j]·cos[j] + (g·sin)[j + hd/2]` for `j < hd/2`, `g[j]·cos[j] − (g·sin)[j − hd/2]`
+/// above. The tables are the op's second and third inputs, read in place.
 struct Rope {
-    cos: Vec<f32>,
-    sin: Vec<f32>,
     inverse: bool,
 }
 
-impl Rope {
-    fn run(&self, x: &[f32], dims: &[usize]) -> Result<Vec<f32>> {
+impl CustomOp3 for Rope {
+    fn name(&self) -> &'static str {
+        if self.inverse {
+            "quovla-rope-transpose"
+        } else {
+            "quovla-rope"
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, cos, sin) = (
+            slice(s1, l1, self.name())?,
+            slice(s2, l2, self.name())?,
+            slice(s3, l3, self.name())?,
+        );
+        let dims = l1.dims();
         let &[b, h, l, hd] = dims else {
             candle_core::bail!("rope: expected [B, H, L, hd], got {dims:?}");
         };
-        if self.cos.len() != b * l * hd || self.sin.len() != b * l * hd || hd % 2 != 0 {
-            candle_core::bail!("rope: tables do not match {dims:?}");
+        if l2.dims() != [b, 1, l, hd] || l3.dims() != [b, 1, l, hd] || hd % 2 != 0 {
+            candle_core::bail!("rope: tables {:?} do not match {dims:?}", l2.dims());
         }
         let half = hd / 2;
+        let inverse = self.inverse;
         let row = |r: usize, x: &[f32], y: &mut [f32]| {
             let t = ((r / (h * l)) * l + r % l) * hd;
-            let (c, s) = (&self.cos[t..t + hd], &self.sin[t..t + hd]);
+            let (c, s) = (&cos[t..t + hd], &sin[t..t + hd]);
             for j in 0..half {
-                if self.inverse {
+                if inverse {
                     y[j] = x[j] * c[j] + x[j + half] * s[j + half];
                     y[j + half] = x[j + half] * c[j + half] - x[j] * s[j];
                 } else {
@@ -423,46 +446,30 @@ impl Rope {
                     row(task * rows_per_task + k, i, o);
                 }
             });
-        Ok(out)
-    }
-}
-
-impl CustomOp1 for Rope {
-    fn name(&self) -> &'static str {
-        if self.inverse {
-            "quovla-rope-transpose"
-        } else {
-            "quovla-rope"
-        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = slice(s, l, self.name())?;
-        Ok((CpuStorage::F32(self.run(x, l.dims())?), l.shape().clone()))
-    }
-
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let transpose = Rope {
-            cos: self.cos.clone(),
-            sin: self.sin.clone(),
             inverse: !self.inverse,
         };
-        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&transpose)?))
+        let dx = grad.contiguous()?.apply_op3_no_bwd(cos, sin, &transpose)?;
+        // The tables are constants: no gradient.
+        Ok((Some(dx), None, None))
     }
 }
 
 /// Rotary embedding of `x [B, H, L, hd]` with constant tables `cos`, `sin` `[B, 1, L, hd]`
 /// (half-split layout), fused (`x` f32 on the CPU).
 pub fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
-    let table = |t: &Tensor| -> Result<Vec<f32>> {
-        t.detach()
-            .flatten_all()?
-            .to_dtype(DType::F32)?
-            .to_vec1::<f32>()
-    };
-    x.contiguous()?.apply_op1(Rope {
-        cos: table(cos)?,
-        sin: table(sin)?,
-        inverse: false,
-    })
+    let table = |t: &Tensor| t.detach().to_dtype(DType::F32)?.contiguous();
+    x.contiguous()?
+        .apply_op3(&table(cos)?, &table(sin)?, Rope { inverse: false })
 }
