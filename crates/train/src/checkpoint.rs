@@ -48,6 +48,15 @@ pub const CONFIG_FILE: &str = "train.toml";
 pub const NORM_STATS_FILE: &str = "norm_stats.json";
 /// Step, loader position and RNGs.
 pub const STATE_FILE: &str = "state.json";
+/// Every file a checkpoint folder must hold.
+pub const FILES: [&str; 6] = [
+    MODEL_FILE,
+    OPTIMIZER_FILE,
+    OPTIMIZER_JSON,
+    CONFIG_FILE,
+    NORM_STATS_FILE,
+    STATE_FILE,
+];
 
 /// `state.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -270,14 +279,7 @@ impl Checkpoint {
                 path: dir.to_path_buf(),
             });
         }
-        for f in [
-            MODEL_FILE,
-            OPTIMIZER_FILE,
-            OPTIMIZER_JSON,
-            CONFIG_FILE,
-            NORM_STATS_FILE,
-            STATE_FILE,
-        ] {
+        for f in FILES {
             if !dir.join(f).is_file() {
                 return Err(Error::Missing { path: dir.join(f) });
             }
@@ -599,14 +601,7 @@ mod tests {
             let e = Checkpoint::open(d).unwrap_err().to_string();
             assert!(e.contains(file), "{file}: {e}");
         };
-        for f in [
-            MODEL_FILE,
-            OPTIMIZER_FILE,
-            OPTIMIZER_JSON,
-            CONFIG_FILE,
-            NORM_STATS_FILE,
-            STATE_FILE,
-        ] {
+        for f in FILES {
             let d = copy("step-000001");
             std::fs::remove_file(d.join(f)).unwrap();
             expect(&d, f);
