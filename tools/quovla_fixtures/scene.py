@@ -38,6 +38,16 @@ BLOCK_COLORS = {
     "blue": (40, 70, 200),
 }
 BLOCK_SIZE = 0.07  # m (square side)
+# Where each block may lie: (radius range in m, angle range in degrees from the x axis). The
+# sectors do not overlap (at least 0.2 m between two blocks), so a block's colour tells a
+# policy trained on a handful of episodes roughly where it is, and its image the rest: with
+# blocks anywhere, twenty episodes cannot teach a small model the map from pixels to joint
+# targets (DESIGN §11, "the fixture task").
+BLOCK_SECTORS = {
+    "red": ((0.40, 0.54), (128.0, 148.0)),
+    "blue": ((0.40, 0.54), (80.0, 100.0)),
+    "green": ((0.40, 0.54), (32.0, 52.0)),
+}
 
 TASKS = [
     "move to the red block",
@@ -204,14 +214,9 @@ def plan_segment(
     g_start: float | None = None,
 ) -> Segment:
     """Random blocks and start, the goal the task asks for, the motion timing."""
-    # three blocks, apart from each other
-    blocks: dict[str, tuple[float, float]] = {}
-    for color in BLOCK_COLORS:
-        for _ in range(1000):
-            p = sample_point(rng, (0.32, 0.62), (25.0, 155.0))
-            if all(math.dist(p, o) > 0.17 for o in blocks.values()):
-                break
-        blocks[color] = p
+    # Each block somewhere in its own sector of the table (BLOCK_SECTORS): the prompt tells a
+    # policy roughly where to go, the images exactly where.
+    blocks = {color: sample_point(rng, *BLOCK_SECTORS[color]) for color in BLOCK_COLORS}
     if q_start is None:
         start = sample_point(rng, (0.30, 0.50), (60.0, 120.0))
         q0 = np.concatenate([ik(start), hidden_goal(start) + rng.normal(0, 0.05, 3)])

@@ -89,6 +89,12 @@ pub struct ObjectiveConfig {
     pub lambda1: f64,
     /// λ2, weight of the second-difference term of C(v).
     pub lambda2: f64,
+    /// The ε of `N(v) = (v − mean_t) / (std_t + ε)`: 1e-6 (DESIGN §6) by default. A dim
+    /// nearly constant over the horizon (a held action's velocity near τ = 0) has a std near
+    /// 0, and `N` blows its rounding noise up to unit variance, so `C` (and its gradient,
+    /// ∝ 1/(std + ε)) measures noise; a larger ε (0.1 in normalized action units) leaves
+    /// such dims near 0. DESIGN §11 "The temporal-complexity hinge from scratch".
+    pub std_eps: f64,
 }
 
 impl Default for ObjectiveConfig {
@@ -98,9 +104,13 @@ impl Default for ObjectiveConfig {
             lambda_tc: 0.3,
             lambda1: 1.0,
             lambda2: 1.0,
+            std_eps: DEFAULT_STD_EPS,
         }
     }
 }
+
+/// The paper's (our DESIGN §6 reading's) ε in `N(v)`.
+pub const DEFAULT_STD_EPS: f64 = 1e-6;
 
 /// The whole model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -129,6 +139,12 @@ pub struct ModelConfig {
     /// (π0.5 reads the state from the prompt's bins only); DESIGN §11.
     #[serde(default)]
     pub state_cond: bool,
+    /// Only the first this many dims of the noisy actions `x_τ` reach `action_in_proj`; the
+    /// rest are zeroed. The padded dims of `x_τ` are pure noise (`τ·ε`, the action being 0
+    /// there) that a model trained from scratch must first learn to ignore; openpi feeds them,
+    /// so `None` (every dim) in both presets. DESIGN §11.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_input_dims: Option<usize>,
     /// RMSNorm epsilon of both Gemmas.
     pub rms_eps: f64,
     /// LayerNorm epsilon of SigLIP and the quotient block.
@@ -190,6 +206,7 @@ impl ModelConfig {
             action_dim: 32,
             max_token_len: 96,
             state_cond: false,
+            action_input_dims: None,
             rms_eps: 1e-6,
             ln_eps: 1e-6,
             rope_theta: 10_000.0,
@@ -239,6 +256,7 @@ impl ModelConfig {
             action_dim: 32,
             max_token_len: 200,
             state_cond: false,
+            action_input_dims: None,
             rms_eps: 1e-6,
             ln_eps: 1e-6,
             rope_theta: 10_000.0,
@@ -247,6 +265,14 @@ impl ModelConfig {
 
     /// Checks the sizes fit together (head splits, the expert's prefix projections).
     pub fn check(&self) -> Result<(), String> {
+        if let Some(n) = self.action_input_dims {
+            if n == 0 || n > self.action_dim {
+                return Err(format!(
+                    "action_input_dims {n} must be in 1..={}",
+                    self.action_dim
+                ));
+            }
+        }
         let v = &self.vision;
         if v.patch_size == 0 || !v.image_size.is_multiple_of(v.patch_size) {
             return Err(format!(

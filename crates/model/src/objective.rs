@@ -12,14 +12,14 @@ use crate::error::{ModelError, Result};
 use crate::ops;
 
 /// `N(v)`: per sample, each action dim standardized over the horizon,
-/// `(v − mean_t) / (std_t + 1e-6)` with the population std. `v` is `[B, T, D]` with only
-/// real dims. The std is `sqrt(var + 1e-12)` so a dim constant over the horizon has a finite
-/// gradient (a difference below 1e-6 of the std itself).
-pub fn standardize(v: &Tensor) -> Result<Tensor> {
+/// `(v − mean_t) / (std_t + eps)` with the population std (`eps` 1e-6 in DESIGN §6). `v` is
+/// `[B, T, D]` with only real dims. The std is `sqrt(var + 1e-12)` so a dim constant over
+/// the horizon has a finite gradient (a difference below 1e-6 of the std itself).
+pub fn standardize(v: &Tensor, eps: f64) -> Result<Tensor> {
     let mean = v.mean_keepdim(1)?;
     let centred = v.broadcast_sub(&mean)?;
     let std = (centred.sqr()?.mean_keepdim(1)? + 1e-12)?.sqrt()?;
-    Ok(centred.broadcast_div(&(std + 1e-6)?)?)
+    Ok(centred.broadcast_div(&(std + eps)?)?)
 }
 
 /// `C(v)` per sample, `[B]`: `λ1 · Σ_t ‖v_{t+1} − v_t‖² / ((T−1)·D) + λ2 · Σ_t ‖v_{t+2} −
@@ -82,7 +82,11 @@ pub fn objective(
         )));
     }
     let l_q = (v_q - u)?.sqr()?.mean_all()?;
-    let cq = temporal_complexity(&standardize(v_q)?, config.lambda1, config.lambda2)?;
+    let cq = temporal_complexity(
+        &standardize(v_q, config.std_eps)?,
+        config.lambda1,
+        config.lambda2,
+    )?;
     let c_q = ops::scalar(&cq.mean_all()?)?;
     let mut metrics = ObjectiveMetrics {
         l_q: ops::scalar(&l_q)?,
@@ -103,7 +107,11 @@ pub fn objective(
                     v_q.dims()
                 )));
             }
-            let cr = temporal_complexity(&standardize(v_r)?, config.lambda1, config.lambda2)?;
+            let cr = temporal_complexity(
+                &standardize(v_r, config.std_eps)?,
+                config.lambda1,
+                config.lambda2,
+            )?;
             // max(d, 0) as d·[d > 0] with a constant mask: where C(N(v_q)) ties C(N(v_r))
             // (a fresh model whose two branches agree) the gradient is 0, as PyTorch's and
             // JAX's relu give; candle's relu passes slope 1 at 0.
@@ -183,6 +191,7 @@ mod tests {
             lambda_tc: 0.3,
             lambda1: 1.0,
             lambda2: 0.5,
+            std_eps: crate::config::DEFAULT_STD_EPS,
         };
         let out = objective(&tq, Some(&tr), &tu, &cfg).unwrap();
         let rows = |v: &[f32], s: usize| -> Vec<Vec<f64>> {
@@ -393,6 +402,7 @@ pub fn evaluate_pieces(
         lambda_tc: 1.0,
         lambda1: options.lambda1,
         lambda2: options.lambda2,
+        std_eps: crate::config::DEFAULT_STD_EPS,
     };
     let out = objective(&v_q, Some(&v_r), &u, &cfg)?;
     let pieces = Pieces {

@@ -363,3 +363,38 @@ fn sampled_actions_depend_on_the_observation() {
         .unwrap();
     assert!(diff > 1e-3, "the observation changes the sample by {diff}");
 }
+
+#[test]
+fn zeroed_action_padding_makes_the_velocity_blind_to_the_padded_noise() {
+    let velocity_change = |action_input_dims: Option<usize>| {
+        let mut c = ModelConfig::tiny();
+        c.action_input_dims = action_input_dims;
+        let model = perturbed(c);
+        let (input, flow) = batch(&model, 2, 12);
+        let d = Device::Cpu;
+        let prefix = model.prefix(&input.prefix).unwrap();
+        let ctx = model.expert_context(&prefix.hidden, &prefix).unwrap();
+        let x_t = Tensor::from_vec(Rng::new(3).normal_vec(2 * 50 * 32, 1.0), (2, 50, 32), &d)
+            .unwrap();
+        // Other values in dims 7..32 only: what padding carries.
+        let real = x_t.narrow(2, 0, 7).unwrap();
+        let other_pad =
+            Tensor::from_vec(Rng::new(4).normal_vec(2 * 50 * 25, 1.0), (2, 50, 25), &d).unwrap();
+        let x_other = Tensor::cat(&[&real, &other_pad], 2).unwrap();
+        let v = model.velocity(&ctx, &x_t, &flow.tau).unwrap();
+        let w = model.velocity(&ctx, &x_other, &flow.tau).unwrap();
+        (v - w)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    assert_eq!(velocity_change(Some(7)), 0.0);
+    assert!(velocity_change(None) > 1e-3, "openpi's default feeds every dim");
+    let mut c = ModelConfig::tiny();
+    c.action_input_dims = Some(33);
+    assert!(c.check().unwrap_err().contains("action_input_dims"));
+}

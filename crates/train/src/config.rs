@@ -163,6 +163,14 @@ pub struct TrainConfig {
     /// Square image side fed to the model; default: the preset's ([`Preset::image_size`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub image_size: Option<u32>,
+    /// Vision patch side in pixels; default: the preset's (tiny 8, pi05 14). `image_size`
+    /// must be a multiple of it. Tiny's 16 gives 16 tokens per 64-pixel image instead of 64.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub patch_size: Option<u32>,
+    /// Feed the padded action dims of `x_τ` to the expert as zeros instead of noise
+    /// (default false: openpi feeds the noise, and pretrained weights expect it).
+    #[serde(default)]
+    pub zero_action_padding: bool,
 }
 
 /// `[quotient]`: the quantized quotient block (DESIGN §6).
@@ -435,6 +443,15 @@ impl TrainConfig {
                 return Err(invalid("image_size", format!("{s}: expected 1 to 4096")));
             }
         }
+        if let Some(p) = self.patch_size {
+            let side = self.image_size();
+            if p == 0 || !side.is_multiple_of(p) {
+                return Err(invalid(
+                    "patch_size",
+                    format!("{p}: expected a divisor of the image side {side}"),
+                ));
+            }
+        }
         if let Some(cams) = &self.cameras {
             check_names("cameras", cams)?;
         }
@@ -633,6 +650,21 @@ mod tests {
         assert_eq!(p.image_size(), 224);
         let o = parse("dataset = \"d\"\npreset = \"pi05\"\nimage_size = 112\n").unwrap();
         assert_eq!(o.image_size(), 112);
+    }
+
+    #[test]
+    fn the_patch_size_must_divide_the_image_side() {
+        let ok = parse("dataset = \"d\"\npatch_size = 16\nzero_action_padding = true\n").unwrap();
+        assert_eq!(ok.patch_size, Some(16));
+        assert!(ok.zero_action_padding);
+        let e = parse("dataset = \"d\"\npatch_size = 24\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("patch_size") && e.contains("64"), "{e}");
+        let e = parse("dataset = \"d\"\n[objective]\nstd_eps = \"big\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("std_eps"), "{e}");
     }
 
     #[test]

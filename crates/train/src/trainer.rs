@@ -40,6 +40,12 @@ pub fn model_config(config: &TrainConfig, shape: &DataShape) -> Result<ModelConf
     m.quotient.alpha_init = q.alpha_init;
     m.vision.image_size = config.image_size() as usize;
     m.state_cond = config.state_cond;
+    if let Some(p) = config.patch_size {
+        m.vision.patch_size = p as usize;
+    }
+    if config.zero_action_padding {
+        m.action_input_dims = Some(shape.action_dim);
+    }
     if let Some(n) = config.max_token_len {
         m.max_token_len = n;
     }
