@@ -374,8 +374,8 @@ fn zeroed_action_padding_makes_the_velocity_blind_to_the_padded_noise() {
         let d = Device::Cpu;
         let prefix = model.prefix(&input.prefix).unwrap();
         let ctx = model.expert_context(&prefix.hidden, &prefix).unwrap();
-        let x_t = Tensor::from_vec(Rng::new(3).normal_vec(2 * 50 * 32, 1.0), (2, 50, 32), &d)
-            .unwrap();
+        let x_t =
+            Tensor::from_vec(Rng::new(3).normal_vec(2 * 50 * 32, 1.0), (2, 50, 32), &d).unwrap();
         // Other values in dims 7..32 only: what padding carries.
         let real = x_t.narrow(2, 0, 7).unwrap();
         let other_pad =
@@ -393,7 +393,10 @@ fn zeroed_action_padding_makes_the_velocity_blind_to_the_padded_noise() {
             .unwrap()
     };
     assert_eq!(velocity_change(Some(7)), 0.0);
-    assert!(velocity_change(None) > 1e-3, "openpi's default feeds every dim");
+    assert!(
+        velocity_change(None) > 1e-3,
+        "openpi's default feeds every dim"
+    );
     let mut c = ModelConfig::tiny();
     c.action_input_dims = Some(33);
     assert!(c.check().unwrap_err().contains("action_input_dims"));
