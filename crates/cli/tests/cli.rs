@@ -50,6 +50,21 @@ fn bad_input_exits_1_naming_the_file() {
             assert!(!err.contains("panicked"), "{err}");
         }
     }
+    // A library error that prints its source and exposes it as `source()` too: said once.
+    let missing_config = dir.join("missing.toml");
+    let o = quovla(&[
+        "convert",
+        "--config",
+        &missing_config.display().to_string(),
+        "--output",
+        &dir.join("out").display().to_string(),
+        &dir.display().to_string(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = stderr(&o);
+    assert!(err.contains("missing.toml"), "{err}");
+    let os_error = "(os error 2)";
+    assert_eq!(err.matches(os_error).count(), 1, "{err}");
     // Truncated MCAP: partial counts on stdout, the damage on stderr, exit 1.
     let bytes = std::fs::read(fixture("mcap/episode_000.mcap")).unwrap();
     let cut = dir.join("cut.mcap");
