@@ -31,6 +31,8 @@ fn median_ms(
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    // As `quovla train` does (quovla_model::allocator).
+    quovla_model::allocator::keep_freed_memory();
     let iters: usize = std::env::var("QUOVLA_BENCH_ITERS")
         .ok()
         .and_then(|s| s.parse().ok())

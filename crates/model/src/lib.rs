@@ -7,6 +7,7 @@
 //! (`softmax_last_dim`, `rms_norm`, `layer_norm`, `rope`, `sdpa`) silently cut the graph, so
 //! this crate does not use them.
 
+pub mod allocator;
 pub mod rng;
 
 pub use rng::Rng;
