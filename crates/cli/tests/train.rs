@@ -176,6 +176,55 @@ fn frozen_parameters_stay_put_and_the_state_conditions_the_expert() {
 }
 
 #[test]
+fn a_run_without_cameras_trains_everything_else_and_the_demo_switches_sample() {
+    let root = temp("nocam");
+    let data = chunks(&root);
+    // No camera: the vision tower has no path to the loss and is left untrained instead of
+    // failing AdamW's every-parameter-has-a-gradient check. The demo's switches ride along.
+    let extra = "cameras = []\nstate_cond = true\nprompt_format = \"plain\"\nmax_token_len = 24\n\
+                 zero_action_padding = true\n[objective]\nstd_eps = 0.1\n";
+    let cfg = config(&root, &data, "nocam", extra);
+    quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
+    let load = |step: &str| {
+        candle_core::safetensors::load(
+            root.join("nocam/checkpoints")
+                .join(step)
+                .join("model.safetensors"),
+            &candle_core::Device::Cpu,
+        )
+        .unwrap()
+    };
+    let (a, b) = (load("step-000002"), load("step-000004"));
+    let same = |name: &str| {
+        a[name].flatten_all().unwrap().to_vec1::<f32>().unwrap()
+            == b[name].flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    assert!(same(
+        "paligemma_with_expert.paligemma.model.vision_tower.vision_model.encoder.layers.0.mlp.fc1.weight"
+    ));
+    assert!(!same("action_in_proj.weight"));
+    let out = quovla_ok(&[
+        "sample",
+        "--checkpoint",
+        &s(&root.join("nocam")),
+        "--dataset",
+        &s(&data),
+        "--json",
+    ]);
+    let doc: serde_json::Value =
+        serde_json::from_str(&String::from_utf8_lossy(&out.stdout)).unwrap();
+    assert!(doc["mse"].as_f64().unwrap().is_finite());
+
+    let cfg = config(&root, &data, "patch", "patch_size = 16\n");
+    quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
+    let cfg = config(&root, &data, "badpatch", "patch_size = 24\n");
+    let out = quovla(&["train", "--config", &s(&cfg), "--quiet"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("patch_size"));
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
 fn bad_train_configs_fail_naming_the_key() {
     let root = temp("bad");
     let data = root.join("missing-dataset");

@@ -20,6 +20,12 @@ use crate::error::{CandleExt, Error, Result};
 use crate::loader::{Batch, DataShape, LoaderOptions, LoaderState, TrainLoader, ValidationLoader};
 use crate::{AdamW, AdamWOptions, Schedule};
 
+/// Parameter-name prefixes only images reach: left untrained when no camera is used.
+const IMAGE_ONLY_PARAMS: [&str; 2] = [
+    "paligemma_with_expert.paligemma.model.vision_tower.",
+    "paligemma_with_expert.paligemma.model.multi_modal_projector.",
+];
+
 /// The model's configuration for a train config and a dataset's shape: the preset's sizes,
 /// the quotient switches of the config, horizon and padded action dim of the dataset.
 pub fn model_config(config: &TrainConfig, shape: &DataShape) -> Result<ModelConfig> {
@@ -272,6 +278,18 @@ pub fn train(
                 "freeze: {prefix:?} matches no parameter of this model"
             )));
         }
+    }
+    if loader_options.cameras.is_empty() {
+        // `cameras = []` (state and prompt only): the vision tower and the projector have no
+        // path to the loss, and AdamW refuses a parameter without a gradient.
+        frozen.extend(
+            params
+                .iter()
+                .filter(|(name, _)| IMAGE_ONLY_PARAMS.iter().any(|p| name.starts_with(p)))
+                .map(|(name, _)| name.clone()),
+        );
+        frozen.sort();
+        frozen.dedup();
     }
     optimizer.freeze(frozen)?;
     let mut loader = TrainLoader::new(&dataset, loader_options.clone(), loader_state, device)?;
