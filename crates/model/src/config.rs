@@ -93,7 +93,7 @@ pub struct ObjectiveConfig {
     /// nearly constant over the horizon (a held action's velocity near τ = 0) has a std near
     /// 0, and `N` blows its rounding noise up to unit variance, so `C` (and its gradient,
     /// ∝ 1/(std + ε)) measures noise; a larger ε (0.1 in normalized action units) leaves
-    /// such dims near 0. DESIGN §11 "The temporal-complexity hinge from scratch".
+    /// such dims near 0. DESIGN §11 "The `tiny` demo".
     pub std_eps: f64,
 }
 

@@ -492,6 +492,7 @@ impl TrainConfig {
         non_negative("objective.lambda_tc", o.lambda_tc)?;
         non_negative("objective.lambda1", o.lambda1)?;
         non_negative("objective.lambda2", o.lambda2)?;
+        positive("objective.std_eps", o.std_eps)?;
 
         let p = &self.optimizer;
         positive("optimizer.lr", p.lr)?;
@@ -661,10 +662,12 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("patch_size") && e.contains("64"), "{e}");
-        let e = parse("dataset = \"d\"\n[objective]\nstd_eps = \"big\"\n")
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("std_eps"), "{e}");
+        for bad in ["\"big\"", "0.0", "-1.0"] {
+            let e = parse(&format!("dataset = \"d\"\n[objective]\nstd_eps = {bad}\n"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("std_eps"), "{bad}: {e}");
+        }
     }
 
     #[test]
