@@ -185,3 +185,24 @@ fn rope_matches_composed() {
     let reference = ops::apply_rope_composed(&x, &c1, &s1).unwrap();
     assert!(max_rel_diff(&broadcast, &reference) < 1e-6);
 }
+
+#[test]
+fn the_fast_exponential_is_within_two_ulp_of_exp_everywhere() {
+    use quovla_model::fused::exp_f32;
+    let mut worst = 0f64;
+    let mut x = -87.3f32;
+    while x < 88.0 {
+        let want = f64::from(x).exp();
+        let rel = ((f64::from(exp_f32(x)) - want) / want).abs();
+        worst = worst.max(rel);
+        x += 0.000_731;
+    }
+    // f32's unit roundoff is 6e-8: two ulp ≈ 2.4e-7.
+    assert!(worst < 2.5e-7, "worst relative error {worst}");
+    assert_eq!(exp_f32(0.0), 1.0);
+    assert_eq!(exp_f32(-0.0), 1.0);
+    assert_eq!(exp_f32(-1e9), 0.0, "a masked logit contributes nothing");
+    assert_eq!(exp_f32(f32::NEG_INFINITY), 0.0);
+    assert_eq!(exp_f32(1e9), f32::INFINITY);
+    assert!(exp_f32(f32::NAN).is_nan());
+}
