@@ -509,3 +509,100 @@ pub fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
     x.contiguous()?
         .apply_op3(&table(cos)?, &table(sin)?, Rope { inverse: false })
 }
+
+// ---------------------------------------------------------------------------------------
+// Bias addition over rows
+
+/// `y = x + b` for `x [.., C]` and `b [C]`. candle's `broadcast_add` backward reduces the
+/// gradient to `b`'s shape with a strided single-threaded sum over every leading dim, the
+/// largest part of the reductions in a `tiny` step; here the bias gradient is a column sum
+/// over row blocks.
+struct AddBias;
+
+/// Column sums of `g [rows, C]` into `[C]`.
+struct ColumnSum;
+
+/// Rows per block of [`ColumnSum`]: fixed, so the partial sums (and their order) do not
+/// depend on the thread count and the result is the same bits on every run.
+const COLUMN_SUM_ROWS: usize = 64;
+
+impl CustomOp2 for AddBias {
+    fn name(&self) -> &'static str {
+        "quovla-add-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s1, l1, self.name())?;
+        let b = slice(s2, l2, self.name())?;
+        let c = last_dim(l1);
+        if l2.dims() != [c] {
+            candle_core::bail!("add-bias: bias {:?} for rows of {c}", l2.dims());
+        }
+        Ok((
+            CpuStorage::F32(rows_map(x, c, |x, y| {
+                for ((y, &x), &b) in y.iter_mut().zip(x).zip(b) {
+                    *y = x + b;
+                }
+            })),
+            l1.shape().clone(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let db = grad.contiguous()?.apply_op1_no_bwd(&ColumnSum)?;
+        Ok((Some(grad.clone()), Some(db)))
+    }
+}
+
+impl CustomOp1 for ColumnSum {
+    fn name(&self) -> &'static str {
+        "quovla-column-sum"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = slice(s, l, self.name())?;
+        let c = last_dim(l);
+        if c == 0 {
+            return Ok((CpuStorage::F32(Vec::new()), Shape::from(0)));
+        }
+        let block = COLUMN_SUM_ROWS * c;
+        let add_rows = |rows: &[f32]| {
+            let mut acc = vec![0f32; c];
+            for row in rows.chunks(c) {
+                for (a, &v) in acc.iter_mut().zip(row) {
+                    *a += v;
+                }
+            }
+            acc
+        };
+        let partials: Vec<Vec<f32>> = if g.len() >= PAR_ELEMENTS {
+            g.par_chunks(block).map(add_rows).collect()
+        } else {
+            g.chunks(block).map(add_rows).collect()
+        };
+        let mut sum = vec![0f32; c];
+        for p in &partials {
+            for (s, &v) in sum.iter_mut().zip(p) {
+                *s += v;
+            }
+        }
+        Ok((CpuStorage::F32(sum), Shape::from(c)))
+    }
+}
+
+/// `x + b` with `b [C]` added to every row of `x [.., C]`, fused (f32 on the CPU).
+pub fn add_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op2(&b.contiguous()?, AddBias)
+}

@@ -31,6 +31,9 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
         _ => x.broadcast_matmul(&w.t()?)?,
     };
     match b {
+        Some(b) if fused::applies(&y) && fused::applies(b) && b.rank() == 1 => {
+            fused::add_bias(&y, b)
+        }
         Some(b) => y.broadcast_add(b),
         None => Ok(y),
     }

@@ -206,3 +206,53 @@ fn the_fast_exponential_is_within_two_ulp_of_exp_everywhere() {
     assert_eq!(exp_f32(1e9), f32::INFINITY);
     assert!(exp_f32(f32::NAN).is_nan());
 }
+
+#[test]
+fn bias_addition_matches_broadcast_add_with_both_gradients() {
+    let run = |x: &Tensor, fused_path: bool, seed: u64| {
+        let c = *x.dims().last().unwrap();
+        let mut rng = Rng::new(seed);
+        let xv = Var::from_tensor(&x.contiguous().unwrap()).unwrap();
+        let bv = Var::from_vec(rng.normal_vec(c, 1.0), c, &Device::Cpu).unwrap();
+        let y = if fused_path {
+            fused::add_bias(xv.as_tensor(), bv.as_tensor()).unwrap()
+        } else {
+            xv.as_tensor().broadcast_add(bv.as_tensor()).unwrap()
+        };
+        let w =
+            Tensor::from_vec(rng.normal_vec(y.elem_count(), 1.0), y.shape(), &Device::Cpu).unwrap();
+        let grads = (&y * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        (
+            y,
+            grads.get(xv.as_tensor()).unwrap().clone(),
+            grads.get(bv.as_tensor()).unwrap().clone(),
+        )
+    };
+    let mut shapes = inputs(9);
+    // Enough rows for several column-sum blocks on several threads.
+    shapes.push(
+        Tensor::from_vec(
+            Rng::new(4).normal_vec(8 * 224 * 96, 1.0),
+            (8, 224, 96),
+            &Device::Cpu,
+        )
+        .unwrap(),
+    );
+    for (i, x) in shapes.iter().enumerate() {
+        let (yf, gxf, gbf) = run(x, true, 20 + i as u64);
+        let (yc, gxc, gbc) = run(x, false, 20 + i as u64);
+        assert_eq!(max_rel_diff(&yf, &yc), 0.0, "input {i}: x + b is exact");
+        assert_eq!(max_rel_diff(&gxf, &gxc), 0.0, "input {i}");
+        let db = max_rel_diff(&gbf, &gbc);
+        assert!(db < 1e-5, "input {i}: bias gradient differs by {db}");
+    }
+    // The bias gradient does not depend on the thread count (fixed blocks, ordered sum).
+    let x = &shapes[shapes.len() - 1];
+    let (_, _, a) = run(x, true, 3);
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let (_, _, b) = one.install(|| run(x, true, 3));
+    assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+}
