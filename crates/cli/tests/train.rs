@@ -132,6 +132,24 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
     std::fs::remove_dir_all(&root).unwrap();
 }
 
+/// The model weights of checkpoint `step` of the run at `run`.
+fn checkpoint_weights(
+    run: &Path,
+    step: &str,
+) -> std::collections::HashMap<String, candle_core::Tensor> {
+    candle_core::safetensors::load(
+        run.join("checkpoints").join(step).join("model.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap()
+}
+
+/// Whether two tensors hold the same f32 values, bit for bit.
+fn same_values(a: &candle_core::Tensor, b: &candle_core::Tensor) -> bool {
+    a.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        == b.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
 #[test]
 fn frozen_parameters_stay_put_and_the_state_conditions_the_expert() {
     let root = temp("frozen");
@@ -142,21 +160,11 @@ fn frozen_parameters_stay_put_and_the_state_conditions_the_expert() {
     );
     let cfg = config(&root, &data, "frozen", &extra);
     quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
-    let load = |step: &str| {
-        candle_core::safetensors::load(
-            root.join("frozen/checkpoints")
-                .join(step)
-                .join("model.safetensors"),
-            &candle_core::Device::Cpu,
-        )
-        .unwrap()
-    };
-    let (a, b) = (load("step-000002"), load("step-000004"));
-    let same = |name: &str| {
-        let (x, y) = (&a[name], &b[name]);
-        x.flatten_all().unwrap().to_vec1::<f32>().unwrap()
-            == y.flatten_all().unwrap().to_vec1::<f32>().unwrap()
-    };
+    let (a, b) = (
+        checkpoint_weights(&root.join("frozen"), "step-000002"),
+        checkpoint_weights(&root.join("frozen"), "step-000004"),
+    );
+    let same = |name: &str| same_values(&a[name], &b[name]);
     let frozen: Vec<&String> = a.keys().filter(|k| k.starts_with(vision)).collect();
     assert!(!frozen.is_empty());
     for name in frozen {
@@ -185,20 +193,11 @@ fn a_run_without_cameras_trains_everything_else_and_the_demo_switches_sample() {
                  zero_action_padding = true\n[objective]\nstd_eps = 0.1\n";
     let cfg = config(&root, &data, "nocam", extra);
     quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
-    let load = |step: &str| {
-        candle_core::safetensors::load(
-            root.join("nocam/checkpoints")
-                .join(step)
-                .join("model.safetensors"),
-            &candle_core::Device::Cpu,
-        )
-        .unwrap()
-    };
-    let (a, b) = (load("step-000002"), load("step-000004"));
-    let same = |name: &str| {
-        a[name].flatten_all().unwrap().to_vec1::<f32>().unwrap()
-            == b[name].flatten_all().unwrap().to_vec1::<f32>().unwrap()
-    };
+    let (a, b) = (
+        checkpoint_weights(&root.join("nocam"), "step-000002"),
+        checkpoint_weights(&root.join("nocam"), "step-000004"),
+    );
+    let same = |name: &str| same_values(&a[name], &b[name]);
     assert!(same(
         "paligemma_with_expert.paligemma.model.vision_tower.vision_model.encoder.layers.0.mlp.fc1.weight"
     ));

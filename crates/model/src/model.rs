@@ -541,12 +541,11 @@ impl QuoVla {
             Some(s) => (self.time_cond(tau)? + s)?,
             None => self.time_cond(tau)?,
         };
+        let d = x_t.dim(D::Minus1)?;
         let x_in = match self.config.action_input_dims {
-            Some(n) if n < x_t.dim(D::Minus1)? => {
-                let d = x_t.dim(D::Minus1)?;
-                x_t.narrow(D::Minus1, 0, n)?
-                    .pad_with_zeros(D::Minus1, 0, d - n)?
-            }
+            Some(n) if n < d => x_t
+                .narrow(D::Minus1, 0, n)?
+                .pad_with_zeros(D::Minus1, 0, d - n)?,
             _ => x_t.clone(),
         };
         let mut x = self.lin(&x_in, "action_in_proj", true)?;

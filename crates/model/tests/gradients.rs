@@ -66,6 +66,18 @@ fn batch(model: &QuoVla, b: usize, seed: u64) -> (TrainInput, FlowNoise) {
     )
 }
 
+/// `max |a − b|` over all elements.
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 /// A fresh model whose zero-initialized modulation and norm weights are moved off zero (a
 /// "trained" state): at openpi's initialization the adaRMS gates are 0, so the expert's
 /// attention and MLP weights get no gradient on the first step by design.
@@ -353,14 +365,7 @@ fn sampled_actions_depend_on_the_observation() {
     .unwrap();
     let a = model.sample_actions(&input.prefix, &noise, 4).unwrap();
     let b = model.sample_actions(&other.prefix, &noise, 4).unwrap();
-    let diff = (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = max_abs_diff(&a, &b);
     assert!(diff > 1e-3, "the observation changes the sample by {diff}");
 }
 
@@ -383,14 +388,7 @@ fn zeroed_action_padding_makes_the_velocity_blind_to_the_padded_noise() {
         let x_other = Tensor::cat(&[&real, &other_pad], 2).unwrap();
         let v = model.velocity(&ctx, &x_t, &flow.tau).unwrap();
         let w = model.velocity(&ctx, &x_other, &flow.tau).unwrap();
-        (v - w)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
+        max_abs_diff(&v, &w)
     };
     assert_eq!(velocity_change(Some(7)), 0.0);
     assert!(

@@ -265,31 +265,27 @@ pub fn train(
         }
     };
     let mut frozen = Vec::new();
+    let names_under = |prefix: &str| -> Vec<String> {
+        params
+            .iter()
+            .filter(|(name, _)| name.starts_with(prefix))
+            .map(|(name, _)| name.clone())
+            .collect()
+    };
     for prefix in &config.freeze {
-        let before = frozen.len();
-        frozen.extend(
-            params
-                .iter()
-                .filter(|(name, _)| name.starts_with(prefix.as_str()))
-                .map(|(name, _)| name.clone()),
-        );
-        if frozen.len() == before {
+        let names = names_under(prefix);
+        if names.is_empty() {
             return Err(Error::Options(format!(
                 "freeze: {prefix:?} matches no parameter of this model"
             )));
         }
+        frozen.extend(names);
     }
     if loader_options.cameras.is_empty() {
         // `cameras = []` (state and prompt only): the vision tower and the projector have no
         // path to the loss, and AdamW refuses a parameter without a gradient.
-        frozen.extend(
-            params
-                .iter()
-                .filter(|(name, _)| IMAGE_ONLY_PARAMS.iter().any(|p| name.starts_with(p)))
-                .map(|(name, _)| name.clone()),
-        );
-        frozen.sort();
-        frozen.dedup();
+        // (AdamW keeps the frozen names as a set: one also listed in `freeze` is harmless.)
+        frozen.extend(IMAGE_ONLY_PARAMS.iter().flat_map(|p| names_under(p)));
     }
     optimizer.freeze(frozen)?;
     let mut loader = TrainLoader::new(&dataset, loader_options.clone(), loader_state, device)?;
