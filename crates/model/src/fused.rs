@@ -574,32 +574,38 @@ impl CustomOp1 for ColumnSum {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let g = slice(s, l, self.name())?;
         let c = last_dim(l);
-        if c == 0 {
-            return Ok((CpuStorage::F32(Vec::new()), Shape::from(0)));
-        }
-        let block = COLUMN_SUM_ROWS * c;
-        let add_rows = |rows: &[f32]| {
-            let mut acc = vec![0f32; c];
-            for row in rows.chunks(c) {
-                for (a, &v) in acc.iter_mut().zip(row) {
-                    *a += v;
-                }
-            }
-            acc
-        };
-        let partials: Vec<Vec<f32>> = if g.len() >= PAR_ELEMENTS {
-            g.par_chunks(block).map(add_rows).collect()
-        } else {
-            g.chunks(block).map(add_rows).collect()
-        };
-        let mut sum = vec![0f32; c];
-        for p in &partials {
-            for (s, &v) in sum.iter_mut().zip(p) {
-                *s += v;
-            }
-        }
-        Ok((CpuStorage::F32(sum), Shape::from(c)))
+        Ok((CpuStorage::F32(column_sums(g, c)), Shape::from(c)))
     }
+}
+
+/// Column sums of `g`, rows of `c`, over fixed blocks of [`COLUMN_SUM_ROWS`] rows (in
+/// parallel when large) added in order: the same bits whatever the thread count.
+pub(crate) fn column_sums(g: &[f32], c: usize) -> Vec<f32> {
+    if c == 0 {
+        return Vec::new();
+    }
+    let block = COLUMN_SUM_ROWS * c;
+    let add_rows = |rows: &[f32]| {
+        let mut acc = vec![0f32; c];
+        for row in rows.chunks(c) {
+            for (a, &v) in acc.iter_mut().zip(row) {
+                *a += v;
+            }
+        }
+        acc
+    };
+    let partials: Vec<Vec<f32>> = if g.len() >= PAR_ELEMENTS {
+        g.par_chunks(block).map(add_rows).collect()
+    } else {
+        g.chunks(block).map(add_rows).collect()
+    };
+    let mut sum = vec![0f32; c];
+    for p in &partials {
+        for (s, &v) in sum.iter_mut().zip(p) {
+            *s += v;
+        }
+    }
+    sum
 }
 
 /// `x + b` with `b [C]` added to every row of `x [.., C]`, fused (f32 on the CPU).

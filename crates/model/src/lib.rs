@@ -14,6 +14,7 @@ pub use rng::Rng;
 pub mod config;
 pub mod error;
 pub mod fused;
+pub mod fused_gemm;
 pub mod model;
 pub mod objective;
 pub mod ops;

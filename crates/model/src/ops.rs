@@ -11,10 +11,23 @@
 
 use candle_core::{DType, Device, Result, Tensor, D};
 
-use crate::fused;
+use crate::{fused, fused_gemm};
 
 /// `x · Wᵀ + b` for `x [.., in]`, `w [out, in]` (PyTorch's layout), `b [out]`.
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    if fused::applies(x)
+        && fused::applies(w)
+        && x.rank() >= 1
+        && w.rank() == 2
+        && b.is_none_or(|b| fused::applies(b) && b.rank() == 1)
+    {
+        return fused_gemm::linear(x, w, b);
+    }
+    linear_composed(x, w, b)
+}
+
+/// [`linear`] from candle's matmul: the definition, and the path on other devices.
+pub fn linear_composed(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     // One `[rows, in] × [in, out]` product over all leading dims rather than a broadcast
     // batched matmul: the weight gradient is then a single matmul, not one per batch entry
     // followed by a sum.
@@ -200,6 +213,32 @@ pub const MASKED: f32 = -1e9;
 /// `[B, Hkv, Lk, hd]` with `Hq` a multiple of `Hkv` (grouped-query attention), `mask`
 /// additive `[B, 1, Lq, Lk]`. Returns `[B, Lq, Hq·hd]`.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+    let mask_fits = match mask {
+        None => true,
+        Some(m) => {
+            fused::applies(m)
+                && q.rank() == 4
+                && k.rank() == 4
+                && m.dims() == [q.dims()[0], 1, q.dims()[2], k.dims()[2]]
+        }
+    };
+    if mask_fits
+        && [q, k, v]
+            .iter()
+            .all(|t| fused::applies(t) && t.elem_count() > 0)
+    {
+        return fused_gemm::attention(q, k, v, mask);
+    }
+    attention_composed(q, k, v, mask)
+}
+
+/// [`attention`] from candle's ops: the definition, and the path on other devices.
+pub fn attention_composed(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+) -> Result<Tensor> {
     let (b, hq, lq, hd) = q.dims4()?;
     let hkv = k.dim(1)?;
     let lk = k.dim(2)?;

@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used)]
 
 use candle_core::{Device, Tensor, Var, D};
-use quovla_model::{fused, ops, Rng};
+use quovla_model::{fused, fused_gemm, ops, Rng};
 
 type Op = fn(&Tensor) -> candle_core::Result<Tensor>;
 
@@ -255,4 +255,133 @@ fn bias_addition_matches_broadcast_add_with_both_gradients() {
         .unwrap();
     let (_, _, b) = one.install(|| run(x, true, 3));
     assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+}
+
+/// Values and gradients (for every input) of `sum(f(inputs) · r)` for a fixed random `r`.
+fn values_and_grads(
+    inputs: &[Tensor],
+    f: &dyn Fn(&[Tensor]) -> Tensor,
+    seed: u64,
+) -> (Tensor, Vec<Tensor>) {
+    let vars: Vec<Var> = inputs
+        .iter()
+        .map(|t| Var::from_tensor(t).unwrap())
+        .collect();
+    let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let y = f(&ts);
+    let r = Tensor::from_vec(
+        Rng::new(seed).normal_vec(y.elem_count(), 1.0),
+        y.shape(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let grads = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    let g = vars
+        .iter()
+        .map(|v| grads.get(v.as_tensor()).unwrap().clone())
+        .collect();
+    (y, g)
+}
+
+/// The fused and composed forms of one op agree on the value and every gradient.
+fn check_all(
+    name: &str,
+    inputs: &[Tensor],
+    fused_op: &dyn Fn(&[Tensor]) -> Tensor,
+    composed: &dyn Fn(&[Tensor]) -> Tensor,
+) {
+    let (yf, gf) = values_and_grads(inputs, fused_op, 5);
+    let (yc, gc) = values_and_grads(inputs, composed, 5);
+    assert_eq!(yf.dims(), yc.dims(), "{name}");
+    let dy = max_rel_diff(&yf, &yc);
+    assert!(dy < 1e-5, "{name}: forward differs by {dy}");
+    for (i, (a, b)) in gf.iter().zip(&gc).enumerate() {
+        let dg = max_rel_diff(a, b);
+        assert!(dg < 1e-4, "{name}: gradient of input {i} differs by {dg}");
+    }
+}
+
+fn random(rng: &mut Rng, dims: &[usize]) -> Tensor {
+    let n = dims.iter().product();
+    Tensor::from_vec(rng.normal_vec(n, 1.0), dims, &Device::Cpu).unwrap()
+}
+
+#[test]
+fn linear_matches_composed_with_and_without_bias() {
+    let mut rng = Rng::new(31);
+    for x_dims in [vec![3, 7], vec![2, 5, 7], vec![4, 3, 2, 7], vec![300, 7]] {
+        for bias in [false, true] {
+            let x = random(&mut rng, &x_dims);
+            let w = random(&mut rng, &[13, 7]);
+            let b = random(&mut rng, &[13]);
+            let inputs = if bias { vec![x, w, b] } else { vec![x, w] };
+            let name = format!("linear {x_dims:?} bias {bias}");
+            let run = |fused_path: bool| {
+                move |t: &[Tensor]| {
+                    let op = if fused_path {
+                        fused_gemm::linear
+                    } else {
+                        ops::linear_composed
+                    };
+                    op(&t[0], &t[1], t.get(2)).unwrap()
+                }
+            };
+            check_all(&name, &inputs, &run(true), &run(false));
+        }
+    }
+    // A transposed (non-contiguous) input takes the same path through a copy.
+    let x = random(&mut rng, &[7, 6]).t().unwrap();
+    let w = random(&mut rng, &[5, 7]);
+    let a = fused_gemm::linear(&x, &w, None).unwrap();
+    let b = ops::linear_composed(&x, &w, None).unwrap();
+    assert!(max_rel_diff(&a, &b) < 1e-5);
+}
+
+#[test]
+fn attention_matches_composed_grouped_masked_and_unmasked() {
+    let mut rng = Rng::new(32);
+    // (batch, query heads, kv heads, query length, key length, head dim)
+    for (b, hq, hkv, lq, lk, hd) in [
+        (2, 4, 1, 5, 7, 8),
+        (3, 2, 2, 6, 6, 4),
+        (1, 6, 3, 1, 9, 16),
+        (2, 8, 8, 33, 40, 32),
+    ] {
+        let q = random(&mut rng, &[b, hq, lq, hd]);
+        let k = random(&mut rng, &[b, hkv, lk, hd]);
+        let v = random(&mut rng, &[b, hkv, lk, hd]);
+        // Every key masked for some query rows (padding) and a few elsewhere.
+        let allowed: Vec<Vec<Vec<bool>>> = (0..b)
+            .map(|bi| {
+                (0..lq)
+                    .map(|i| {
+                        (0..lk)
+                            .map(|j| (i + 1 != lq || bi == 0) && (i * 3 + j) % 5 != 1)
+                            .collect()
+                    })
+                    .collect()
+            })
+            .collect();
+        let mask = ops::additive_mask(&allowed, &Device::Cpu).unwrap();
+        for masked in [false, true] {
+            let m = masked.then_some(&mask);
+            let name = format!("attention b{b} hq{hq} hkv{hkv} lq{lq} lk{lk} hd{hd} mask {masked}");
+            let run = |fused_path: bool| {
+                move |t: &[Tensor]| {
+                    let op = if fused_path {
+                        fused_gemm::attention
+                    } else {
+                        ops::attention_composed
+                    };
+                    op(&t[0], &t[1], &t[2], m).unwrap()
+                }
+            };
+            check_all(
+                &name,
+                &[q.clone(), k.clone(), v.clone()],
+                &run(true),
+                &run(false),
+            );
+        }
+    }
 }
