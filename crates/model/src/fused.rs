@@ -581,23 +581,40 @@ impl CustomOp1 for ColumnSum {
 /// Column sums of `g`, rows of `c`, over fixed blocks of [`COLUMN_SUM_ROWS`] rows (in
 /// parallel when large) added in order: the same bits whatever the thread count.
 pub(crate) fn column_sums(g: &[f32], c: usize) -> Vec<f32> {
+    column_sums_weighted(g, None, c)
+}
+
+/// [`column_sums`] of `g ⊙ w` when `w` (the same shape) is given.
+fn column_sums_weighted(g: &[f32], w: Option<&[f32]>, c: usize) -> Vec<f32> {
     if c == 0 {
         return Vec::new();
     }
     let block = COLUMN_SUM_ROWS * c;
-    let add_rows = |rows: &[f32]| {
+    let add_rows = |(i, rows): (usize, &[f32])| {
         let mut acc = vec![0f32; c];
-        for row in rows.chunks(c) {
-            for (a, &v) in acc.iter_mut().zip(row) {
-                *a += v;
+        match w {
+            Some(w) => {
+                let w = &w[i * block..][..rows.len()];
+                for (row, wrow) in rows.chunks(c).zip(w.chunks(c)) {
+                    for ((a, &v), &u) in acc.iter_mut().zip(row).zip(wrow) {
+                        *a += v * u;
+                    }
+                }
+            }
+            None => {
+                for row in rows.chunks(c) {
+                    for (a, &v) in acc.iter_mut().zip(row) {
+                        *a += v;
+                    }
+                }
             }
         }
         acc
     };
     let partials: Vec<Vec<f32>> = if g.len() >= PAR_ELEMENTS {
-        g.par_chunks(block).map(add_rows).collect()
+        g.par_chunks(block).enumerate().map(add_rows).collect()
     } else {
-        g.chunks(block).map(add_rows).collect()
+        g.chunks(block).enumerate().map(add_rows).collect()
     };
     let mut sum = vec![0f32; c];
     for p in &partials {
@@ -606,6 +623,89 @@ pub(crate) fn column_sums(g: &[f32], c: usize) -> Vec<f32> {
         }
     }
     sum
+}
+
+// ---------------------------------------------------------------------------------------
+// Per-column gain
+
+/// `y = x ⊙ g` for `x [.., C]` and `g [C]` (a normalization's gain). As with the bias,
+/// candle's `broadcast_mul` backward reduced the gain's gradient with a strided
+/// single-threaded sum; here it is a blocked column sum of `dy ⊙ x`.
+struct ScaleColumns;
+
+/// `Σ_rows a ⊙ b` over rows of `C`: the gain's gradient.
+struct ColumnDot;
+
+impl CustomOp2 for ScaleColumns {
+    fn name(&self) -> &'static str {
+        "quovla-scale-columns"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s1, l1, self.name())?;
+        let g = slice(s2, l2, self.name())?;
+        let c = last_dim(l1);
+        if l2.dims() != [c] {
+            candle_core::bail!("scale-columns: gain {:?} for rows of {c}", l2.dims());
+        }
+        Ok((
+            CpuStorage::F32(rows_map(x, c, |x, y| {
+                for ((y, &x), &g) in y.iter_mut().zip(x).zip(g) {
+                    *y = x * g;
+                }
+            })),
+            l1.shape().clone(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        g: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dx = grad.apply_op2_no_bwd(g, &ScaleColumns)?;
+        let dg = grad.apply_op2_no_bwd(x, &ColumnDot)?;
+        Ok((Some(dx), Some(dg)))
+    }
+}
+
+impl CustomOp2 for ColumnDot {
+    fn name(&self) -> &'static str {
+        "quovla-column-dot"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l1.shape() != l2.shape() {
+            candle_core::bail!("column-dot: shapes {:?} and {:?}", l1.dims(), l2.dims());
+        }
+        let a = slice(s1, l1, self.name())?;
+        let b = slice(s2, l2, self.name())?;
+        let c = last_dim(l1);
+        Ok((
+            CpuStorage::F32(column_sums_weighted(a, Some(b), c)),
+            Shape::from(c),
+        ))
+    }
+}
+
+/// `x ⊙ g` with `g [C]` multiplying every row of `x [.., C]`, fused (f32 on the CPU).
+pub fn scale_columns(x: &Tensor, g: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op2(&g.contiguous()?, ScaleColumns)
 }
 
 /// `x + b` with `b [C]` added to every row of `x [.., C]`, fused (f32 on the CPU).

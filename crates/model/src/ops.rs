@@ -44,10 +44,7 @@ pub fn linear_composed(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Ten
         _ => x.broadcast_matmul(&w.t()?)?,
     };
     match b {
-        Some(b) if fused::applies(&y) && fused::applies(b) && b.rank() == 1 => {
-            fused::add_bias(&y, b)
-        }
-        Some(b) => y.broadcast_add(b),
+        Some(b) => add_bias(&y, b),
         None => Ok(y),
     }
 }
@@ -86,12 +83,28 @@ pub fn rms_normalize_composed(x: &Tensor, eps: f64) -> Result<Tensor> {
 
 /// Gemma's RMSNorm: `rms_normalize(x) · (1 + w)`.
 pub fn gemma_rms_norm(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
-    rms_normalize(x, eps)?.broadcast_mul(&(w + 1.0)?)
+    scale_columns(&rms_normalize(x, eps)?, &(w + 1.0)?)
 }
 
 /// LayerNorm over the last axis with gain and bias (population variance, as PyTorch).
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
-    layer_normalize(x, eps)?.broadcast_mul(w)?.broadcast_add(b)
+    add_bias(&scale_columns(&layer_normalize(x, eps)?, w)?, b)
+}
+
+/// `x ⊙ g` for a gain `g [C]` over the last axis of `x [.., C]`.
+pub fn scale_columns(x: &Tensor, g: &Tensor) -> Result<Tensor> {
+    if fused::applies(x) && fused::applies(g) && g.rank() == 1 {
+        return fused::scale_columns(x, g);
+    }
+    x.broadcast_mul(g)
+}
+
+/// `x + b` for a bias `b [C]` over the last axis of `x [.., C]`.
+pub fn add_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if fused::applies(x) && fused::applies(b) && b.rank() == 1 {
+        return fused::add_bias(x, b);
+    }
+    x.broadcast_add(b)
 }
 
 /// `(x − mean) / sqrt(var + eps)` over the last axis: LayerNorm without gain and bias.
