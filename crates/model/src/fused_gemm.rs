@@ -329,7 +329,7 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
 /// `softmax(q·kᵀ/√hd + mask)·v` per head, the query heads that share a key/value head
 /// stacked into one problem. The probabilities are kept for the backward pass.
 struct Attention {
-    /// The additive mask `[B, 1, Lq, Lk]`, a constant (detached, contiguous).
+    /// The additive mask `[B, 1, Lq or 1, Lk]`, a constant (detached, contiguous).
     mask: Option<Tensor>,
     /// `P [B, Hkv, group·Lq, Lk]` from the forward pass.
     probs: Mutex<Option<Vec<f32>>>,
@@ -419,16 +419,21 @@ impl AttentionDims {
 }
 
 impl Attention {
-    /// Runs `f` with the mask's rows (`[B·Lq, Lk]`), or `None` without a mask.
+    /// Runs `f` with the mask's rows and how many there are per batch entry (`Lq`, or 1 for
+    /// a key mask shared by every query), or `None` without a mask.
     fn with_mask<R>(
         &self,
         dims: &AttentionDims,
-        f: impl FnOnce(Option<&[f32]>) -> Result<R>,
+        f: impl FnOnce(Option<(&[f32], usize)>) -> Result<R>,
     ) -> Result<R> {
         let Some(mask) = &self.mask else {
             return f(None);
         };
-        if mask.dims() != [dims.batch, 1, dims.q_len, dims.k_len] {
+        let rows = match mask.dims() {
+            &[b, 1, rows, lk] if b == dims.batch && lk == dims.k_len => rows,
+            _ => 0,
+        };
+        if rows != 1 && rows != dims.q_len {
             candle_core::bail!(
                 "attention: mask {:?} for {}×{} logits",
                 mask.dims(),
@@ -436,7 +441,7 @@ impl Attention {
                 dims.k_len
             );
         }
-        with_data(mask, "attention mask", |m| f(Some(m)))
+        with_data(mask, "attention mask", |m| f(Some((m, rows))))
     }
 }
 
@@ -478,9 +483,9 @@ impl CustomOp3 for Attention {
                     let vg = Mat::rows(&v[p * kv_block..], lk, hd)?;
                     matmul(pr, false, qg, kg.t(), dims.scale(), par)?;
                     for (r, logits) in pr.chunks_mut(lk).enumerate() {
-                        if let Some(mask) = mask {
-                            let l = r % dims.q_len;
-                            let m = &mask[(b * dims.q_len + l) * lk..][..lk];
+                        if let Some((mask, mask_rows)) = mask {
+                            let l = (r % dims.q_len) % mask_rows;
+                            let m = &mask[(b * mask_rows + l) * lk..][..lk];
                             for (x, &m) in logits.iter_mut().zip(m) {
                                 *x += m;
                             }
@@ -601,7 +606,7 @@ fn softmax_in_place(row: &mut [f32]) {
 }
 
 /// Attention on projected `q [B, Hq, Lq, hd]`, `k`, `v [B, Hkv, Lk, hd]` under the additive
-/// `mask [B, 1, Lq, Lk]`, fused (f32 on the CPU; see [`crate::ops::attention`]). Returns
+/// `mask [B, 1, Lq, Lk]` (or `[B, 1, 1, Lk]`, one row for every query), fused (f32 on the CPU; see [`crate::ops::attention`]). Returns
 /// `[B, Lq, Hq·hd]`.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
     let mask = mask.map(|m| m.detach().contiguous()).transpose()?;

@@ -232,7 +232,8 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> R
             fused::applies(m)
                 && q.rank() == 4
                 && k.rank() == 4
-                && m.dims() == [q.dims()[0], 1, q.dims()[2], k.dims()[2]]
+                && (m.dims() == [q.dims()[0], 1, q.dims()[2], k.dims()[2]]
+                    || m.dims() == [q.dims()[0], 1, 1, k.dims()[2]])
         }
     };
     if mask_fits

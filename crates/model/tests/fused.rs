@@ -363,8 +363,20 @@ fn attention_matches_composed_grouped_masked_and_unmasked() {
             })
             .collect();
         let mask = ops::additive_mask(&allowed, &Device::Cpu).unwrap();
-        for masked in [false, true] {
-            let m = masked.then_some(&mask);
+        // A key mask shared by every query, as the model's prefix and expert masks are.
+        let key_mask = ops::additive_mask(
+            &allowed
+                .iter()
+                .map(|a| vec![a[lq / 2].clone()])
+                .collect::<Vec<_>>(),
+            &Device::Cpu,
+        )
+        .unwrap();
+        for (masked, m) in [
+            ("none", None),
+            ("per query", Some(&mask)),
+            ("per key", Some(&key_mask)),
+        ] {
             let name = format!("attention b{b} hq{hq} hkv{hkv} lq{lq} lk{lk} hd{hd} mask {masked}");
             let run = |fused_path: bool| {
                 move |t: &[Tensor]| {
