@@ -23,6 +23,17 @@ pub fn applies(x: &Tensor) -> bool {
 /// more than the work).
 const PAR_ELEMENTS: usize = 1 << 14;
 
+/// `n` zeros, written in parallel when `n` is large: the kernels' outputs are allocated on
+/// the calling thread, and one thread's memset was a sixth of the main thread's time.
+pub(crate) fn zeroed(n: usize) -> Vec<f32> {
+    if n < PAR_ELEMENTS {
+        return vec![0f32; n];
+    }
+    let mut v = Vec::with_capacity(n);
+    v.par_extend(rayon::iter::repeat_n(0f32, n));
+    v
+}
+
 /// The contiguous f32 slice a layout describes, or an error naming the op.
 fn slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &'static str) -> Result<&'a [f32]> {
     let data = storage.as_slice::<f32>()?;
@@ -34,7 +45,7 @@ fn slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &'static str) -> Resu
 
 /// Runs `f(row_in, row_out)` over rows of `width`, in parallel when the tensor is large.
 fn rows_map(input: &[f32], width: usize, f: impl Fn(&[f32], &mut [f32]) + Sync) -> Vec<f32> {
-    let mut out = vec![0f32; input.len()];
+    let mut out = zeroed(input.len());
     if width == 0 {
         return out;
     }
@@ -62,7 +73,7 @@ fn rows_map2(
     width: usize,
     f: impl Fn(&[f32], &[f32], &mut [f32]) + Sync,
 ) -> Vec<f32> {
-    let mut out = vec![0f32; a.len()];
+    let mut out = zeroed(a.len());
     if width == 0 {
         return out;
     }
@@ -472,7 +483,7 @@ impl CustomOp3 for Rope {
                 }
             }
         };
-        let mut out = vec![0f32; x.len()];
+        let mut out = zeroed(x.len());
         let rows_per_task = (PAR_ELEMENTS / hd.max(1)).max(1);
         out.par_chunks_mut(rows_per_task * hd)
             .zip(x.par_chunks(rows_per_task * hd))

@@ -20,7 +20,7 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Stora
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-use crate::fused::{column_sums, exp_f32};
+use crate::fused::{column_sums, exp_f32, zeroed};
 
 // ---------------------------------------------------------------------------------------
 // A bounds-checked view of `gemm::gemm`
@@ -196,9 +196,17 @@ impl Linear {
                 if bias.len() != out {
                     candle_core::bail!("linear: bias of {} for {out} outputs", bias.len());
                 }
-                bias.repeat(rows)
+                let mut y = zeroed(rows * out);
+                if out > 0 {
+                    y.par_chunks_mut(out * 64).for_each(|rows| {
+                        for row in rows.chunks_mut(out) {
+                            row.copy_from_slice(bias);
+                        }
+                    });
+                }
+                y
             }
-            None => vec![0f32; rows * out],
+            None => zeroed(rows * out),
         };
         let x_mat = Mat::rows(xs, rows, width)?;
         let w_t = Mat::rows(ws, out, width)?.t();
@@ -223,7 +231,7 @@ impl Linear {
             with_data(x, OP, |xs| {
                 with_data(w, OP, |ws| {
                     let g_mat = Mat::rows(g, rows, out)?;
-                    let mut dx = vec![0f32; rows * width];
+                    let mut dx = zeroed(rows * width);
                     matmul(
                         &mut dx,
                         false,
@@ -232,7 +240,7 @@ impl Linear {
                         1.0,
                         ALL_THREADS,
                     )?;
-                    let mut dw = vec![0f32; out * width];
+                    let mut dw = zeroed(out * width);
                     matmul(
                         &mut dw,
                         false,
@@ -469,8 +477,8 @@ impl CustomOp3 for Attention {
         let (rows, lk, hd) = (dims.group_rows(), dims.k_len, dims.head_dim);
         let kv_block = lk * hd;
         let par = dims.parallelism();
-        let mut probs = vec![0f32; dims.problems() * rows * lk];
-        let mut heads = vec![0f32; dims.problems() * rows * hd];
+        let mut probs = zeroed(dims.problems() * rows * lk);
+        let mut heads = zeroed(dims.problems() * rows * hd);
         self.with_mask(&dims, |mask| {
             probs
                 .par_chunks_mut(rows * lk)
@@ -497,7 +505,7 @@ impl CustomOp3 for Attention {
         })?;
         // Head-major blocks back to `[B, Lq, Hq·hd]`.
         let row = dims.q_heads * hd;
-        let mut y = vec![0f32; dims.batch * dims.q_len * row];
+        let mut y = zeroed(dims.batch * dims.q_len * row);
         y.par_chunks_mut(dims.q_len * row)
             .enumerate()
             .for_each(|(b, yb)| {
@@ -539,9 +547,9 @@ impl CustomOp3 for Attention {
         let kv_block = lk * hd;
         let par = dims.parallelism();
         let scale = dims.scale();
-        let mut dq = vec![0f32; q.elem_count()];
-        let mut dk = vec![0f32; k.elem_count()];
-        let mut dv = vec![0f32; v.elem_count()];
+        let mut dq = zeroed(q.elem_count());
+        let mut dk = zeroed(k.elem_count());
+        let mut dv = zeroed(v.elem_count());
         with_data(&grad, OP, |g| {
             with_data(q, OP, |q| {
                 with_data(k, OP, |k| {
