@@ -33,6 +33,7 @@ fn median_ms(
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     // As `quovla train` does (quovla_model::allocator).
     quovla_model::allocator::keep_freed_memory();
+    let threads = quovla_model::threads::share_one_pool();
     let iters: usize = std::env::var("QUOVLA_BENCH_ITERS")
         .ok()
         .and_then(|s| s.parse().ok())
@@ -50,7 +51,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     ];
     println!(
         "tiny preset, batch {b}, CPU ({} threads), median of {iters}",
-        rayon_threads()
+        threads
     );
     for (name, quotient, dual) in variants {
         let mut c = ModelConfig::tiny();
@@ -88,8 +89,4 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         std::fs::write(path, serde_json::to_string_pretty(&results)?)?;
     }
     Ok(())
-}
-
-fn rayon_threads() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get())
 }

@@ -20,6 +20,7 @@ pub mod objective;
 pub mod ops;
 pub mod params;
 pub mod quotient;
+pub mod threads;
 pub mod tokenizer;
 pub mod weights;
 

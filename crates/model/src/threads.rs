@@ -1,0 +1,27 @@
+//! One pool of worker threads for a process that trains or samples on the CPU.
+//!
+//! candle runs its matrix products on rayon's pool and its elementwise ops on a second pool
+//! of its own (the "barrier pool"), whose worker spins for a while after every op before
+//! it sleeps; quovla's fused kernels ([`crate::fused`], [`crate::fused_gemm`]) run on rayon.
+//! On 2 cores the spinning worker takes a core from the rayon threads that come next, and
+//! a product split in halves waits for its slower half: on the `tiny` preset a step was
+//! 15 % faster with candle's pool reduced to the calling thread (390–415 → 340 ms, three
+//! alternating rounds). candle also counts the cores again on every matrix product
+//! (reading `/proc/cpuinfo`) unless `RAYON_NUM_THREADS` is set.
+
+/// Makes candle's elementwise ops run on the calling thread (`CANDLE_NUM_THREADS=1`) and fixes
+/// rayon's thread count (`RAYON_NUM_THREADS`) to the count candle would pick, unless the
+/// environment sets either. Call it once at the start of the process, before any tensor op
+/// and before other threads exist. Returns rayon's thread count.
+pub fn share_one_pool() -> usize {
+    let threads = candle_core::utils::get_num_threads();
+    // Only the main thread runs at this point (the caller's contract), so changing the
+    // environment cannot race with a reader.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
+    }
+    threads
+}
