@@ -157,21 +157,49 @@ pub fn rope_tables(
     let half = head_dim / 2;
     let b = positions.len();
     let l = positions.first().map_or(0, Vec::len);
-    let mut cos = Vec::with_capacity(b * l * head_dim);
-    let mut sin = Vec::with_capacity(b * l * head_dim);
     let inv: Vec<f64> = (0..half)
         .map(|i| 1.0 / theta.powf(2.0 * i as f64 / head_dim as f64))
         .collect();
-    for row in positions {
-        for &p in row {
-            for rep in 0..2 {
-                let _ = rep;
-                for f in &inv {
-                    let a = p as f64 * f;
-                    cos.push(a.cos() as f32);
-                    sin.push(a.sin() as f32);
-                }
-            }
+    // Each distinct position's angles once: a batch repeats the same few hundred positions
+    // in every sample, and sin/cos in f64 had been 4 % of a step's main thread.
+    let (lo, hi) = positions
+        .iter()
+        .flatten()
+        .fold((i64::MAX, i64::MIN), |(lo, hi), &p| (lo.min(p), hi.max(p)));
+    let span = if lo <= hi { (hi - lo) as usize + 1 } else { 0 };
+    let angles = |p: i64, cos: &mut Vec<f32>, sin: &mut Vec<f32>| {
+        for f in &inv {
+            let a = p as f64 * f;
+            cos.push(a.cos() as f32);
+            sin.push(a.sin() as f32);
+        }
+    };
+    let (mut table_cos, mut table_sin) = (Vec::new(), Vec::new());
+    let tabled = span <= b * l;
+    if tabled {
+        table_cos.reserve(span * half);
+        table_sin.reserve(span * half);
+        for p in lo..=hi {
+            angles(p, &mut table_cos, &mut table_sin);
+        }
+    }
+    let mut cos = Vec::with_capacity(b * l * head_dim);
+    let mut sin = Vec::with_capacity(b * l * head_dim);
+    let (mut row_cos, mut row_sin) = (Vec::with_capacity(half), Vec::with_capacity(half));
+    for &p in positions.iter().flatten() {
+        let (c, s) = if tabled {
+            let at = (p - lo) as usize * half;
+            (&table_cos[at..at + half], &table_sin[at..at + half])
+        } else {
+            row_cos.clear();
+            row_sin.clear();
+            angles(p, &mut row_cos, &mut row_sin);
+            (&row_cos[..], &row_sin[..])
+        };
+        // The half-split layout repeats the frequencies: [f₀ … f_{h−1}, f₀ … f_{h−1}].
+        for _ in 0..2 {
+            cos.extend_from_slice(c);
+            sin.extend_from_slice(s);
         }
     }
     let shape = (b, 1, l, head_dim);
