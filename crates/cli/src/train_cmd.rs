@@ -100,7 +100,8 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
     let bar = indicatif::ProgressBar::hidden();
     let mut lines = Vec::new();
     let mut warned_truncation = false;
-    let summary = train(&config, &options, |event| match event {
+    // The whole run on a rayon worker, so the products' parallel calls do not cross threads.
+    let summary = quovla_model::threads::on_worker(|| train(&config, &options, |event| match event {
         Event::Start { step, total, parameters } => {
             if show {
                 bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
@@ -143,7 +144,7 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
                 bar.suspend(|| eprintln!("checkpoint {}", dir.display()));
             }
         }
-    })
+    }))
     .with_context(|| format!("training with {}", args.config.display()))?;
     bar.finish_and_clear();
     let mut out = std::io::stdout().lock();

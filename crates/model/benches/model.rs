@@ -30,10 +30,15 @@ fn median_ms(
     Ok(t[t.len() / 2])
 }
 
-fn main() -> Result<(), Box<dyn std::error::Error>> {
-    // As `quovla train` does (quovla_model::allocator).
+fn main() -> Result<(), String> {
+    // As `quovla train` does (quovla_model::allocator, quovla_model::threads): freed memory
+    // kept, one pool of threads, the whole run on one of its workers.
     quovla_model::allocator::keep_freed_memory();
     let threads = quovla_model::threads::share_one_pool();
+    quovla_model::threads::on_worker(|| run(threads).map_err(|e| e.to_string()))
+}
+
+fn run(threads: usize) -> Result<(), Box<dyn std::error::Error>> {
     let iters: usize = std::env::var("QUOVLA_BENCH_ITERS")
         .ok()
         .and_then(|s| s.parse().ok())

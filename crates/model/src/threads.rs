@@ -10,9 +10,10 @@
 //! (reading `/proc/cpuinfo`) unless `RAYON_NUM_THREADS` is set.
 
 /// Makes candle's elementwise ops run on the calling thread (`CANDLE_NUM_THREADS=1`) and fixes
-/// rayon's thread count (`RAYON_NUM_THREADS`) to the count candle would pick, unless the
-/// environment sets either. Call it once at the start of the process, before any tensor op
-/// and before other threads exist. Returns rayon's thread count.
+/// rayon's thread count (`RAYON_NUM_THREADS`) to the count candle would pick (physical
+/// cores), so rayon's pool and candle's products agree on it, unless the environment sets
+/// either. Call it once at the start of the process, before any tensor op, before
+/// [`on_worker`] and before other threads exist. Returns rayon's thread count.
 pub fn share_one_pool() -> usize {
     let threads = candle_core::utils::get_num_threads();
     // Only the main thread runs at this point (the caller's contract), so changing the
@@ -24,4 +25,24 @@ pub fn share_one_pool() -> usize {
         std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
     }
     threads
+}
+
+/// Runs `f` on one of rayon's worker threads, the calling thread waiting for its result.
+///
+/// Every matrix product and fused kernel splits its work with rayon. Called from a thread
+/// outside the pool, each of those calls (hundreds a step) hands its work to the pool, wakes
+/// the workers and puts the caller to sleep until they finish: three threads taking turns on
+/// two cores. On a worker, the caller does its share itself and the other worker steals the
+/// rest. `tiny` step, four alternating rounds of 12: 323–380 → 308–352 ms.
+///
+/// With a single worker `f` runs on the calling thread instead: `f` may wait on a thread
+/// that itself uses the pool (the trainer's loader decodes images with rayon), and that
+/// thread's work needs a worker other than the one waiting.
+pub fn on_worker<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_num_threads() < 2 {
+        return f();
+    }
+    // From outside the pool `rayon::scope` runs its body on a worker and blocks until it
+    // returns; the body may borrow from the caller.
+    rayon::scope(|_| f())
 }
