@@ -216,13 +216,14 @@ impl Linear {
         Ok((CpuStorage::F32(y), Shape::from(shape)))
     }
 
-    /// `dx = g · W`, `dW = gᵀ · x`, `db = Σ_rows g`.
+    /// `dx = g · W`, `dW = gᵀ · x`, `db = Σ_rows g`; `dx` only when `x` is on the graph (the
+    /// raw branch's detached prefix, pixels, noisy actions and time embeddings are not).
     fn backward(
         x: &Tensor,
         w: &Tensor,
         grad: &Tensor,
         with_bias: bool,
-    ) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+    ) -> Result<(Option<Tensor>, Tensor, Option<Tensor>)> {
         const OP: &str = "linear backward";
         let grad = grad.contiguous()?;
         let (out, width) = w.dims2()?;
@@ -231,15 +232,20 @@ impl Linear {
             with_data(x, OP, |xs| {
                 with_data(w, OP, |ws| {
                     let g_mat = Mat::rows(g, rows, out)?;
-                    let mut dx = zeroed(rows * width);
-                    matmul(
-                        &mut dx,
-                        false,
-                        g_mat,
-                        Mat::rows(ws, out, width)?,
-                        1.0,
-                        ALL_THREADS,
-                    )?;
+                    let dx = if x.track_op() {
+                        let mut dx = zeroed(rows * width);
+                        matmul(
+                            &mut dx,
+                            false,
+                            g_mat,
+                            Mat::rows(ws, out, width)?,
+                            1.0,
+                            ALL_THREADS,
+                        )?;
+                        Some(dx)
+                    } else {
+                        None
+                    };
                     let mut dw = zeroed(out * width);
                     matmul(
                         &mut dw,
@@ -256,7 +262,8 @@ impl Linear {
         })?;
         let device = x.device();
         Ok((
-            Tensor::from_vec(dx, x.shape(), device)?,
+            dx.map(|dx| Tensor::from_vec(dx, x.shape(), device))
+                .transpose()?,
             Tensor::from_vec(dw, w.shape(), device)?,
             db.map(|db| Tensor::from_vec(db, out, device)).transpose()?,
         ))
@@ -286,7 +293,7 @@ impl CustomOp2 for Linear {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (dx, dw, _) = Linear::backward(x, w, grad, false)?;
-        Ok((Some(dx), Some(dw)))
+        Ok((dx, Some(dw)))
     }
 }
 
@@ -316,7 +323,7 @@ impl CustomOp3 for Linear {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (dx, dw, db) = Linear::backward(x, w, grad, true)?;
-        Ok((Some(dx), Some(dw), db))
+        Ok((dx, Some(dw), db))
     }
 }
 

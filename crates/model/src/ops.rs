@@ -306,6 +306,14 @@ pub fn attention_composed(
 
 /// Splits `x [B, L, H·hd]` into heads `[B, H, L, hd]`.
 pub fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
+    if fused::applies(x) && x.rank() == 3 && heads > 0 && x.dim(2)? % heads == 0 {
+        return fused::split_heads(x, heads);
+    }
+    split_heads_composed(x, heads)
+}
+
+/// [`split_heads`] as a reshape, a transpose and a copy.
+pub fn split_heads_composed(x: &Tensor, heads: usize) -> Result<Tensor> {
     let (b, l, w) = x.dims3()?;
     x.reshape((b, l, heads, w / heads))?
         .transpose(1, 2)?

@@ -397,3 +397,33 @@ fn attention_matches_composed_grouped_masked_and_unmasked() {
         }
     }
 }
+
+#[test]
+fn head_split_matches_reshape_transpose_copy() {
+    let mut rng = Rng::new(33);
+    for (dims, heads) in [
+        ([2, 5, 12], 3),
+        ([1, 1, 4], 4),
+        ([8, 224, 256], 4),
+        ([3, 7, 6], 1),
+    ] {
+        let x = random(&mut rng, &dims);
+        let name = format!("split heads {dims:?} into {heads}");
+        let run = |fused_path: bool| {
+            move |t: &[Tensor]| {
+                let op = if fused_path {
+                    fused::split_heads
+                } else {
+                    ops::split_heads_composed
+                };
+                op(&t[0], heads).unwrap()
+            }
+        };
+        let (yf, gf) = values_and_grads(&[x.clone()], &run(true), 8);
+        let (yc, gc) = values_and_grads(&[x], &run(false), 8);
+        assert_eq!(yf.dims(), yc.dims(), "{name}");
+        // Pure data movement: exactly the same numbers.
+        assert_eq!(max_rel_diff(&yf, &yc), 0.0, "{name}");
+        assert_eq!(max_rel_diff(&gf[0], &gc[0]), 0.0, "{name}");
+    }
+}
