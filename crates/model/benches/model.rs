@@ -3,8 +3,9 @@
 //! plain π0.5 forward (quotient off, no raw branch).
 //!
 //! Plain std timing (median of N runs after a warm-up), so it needs no bench framework.
-//! Set `QUOVLA_BENCH_ITERS` to change N (default 10) and `QUOVLA_BENCH_JSON` to a path to
-//! also write the numbers as JSON.
+//! Set `QUOVLA_BENCH_ITERS` to change N (default 10), `QUOVLA_BENCH_JSON` to a path to
+//! also write the numbers as JSON, and `QUOVLA_BENCH_ONLY` to run only the settings whose name
+//! contains it (for profiling one of them).
 
 use std::time::Instant;
 
@@ -43,6 +44,7 @@ fn run(threads: usize) -> Result<(), Box<dyn std::error::Error>> {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(10);
+    let only = std::env::var("QUOVLA_BENCH_ONLY").unwrap_or_default();
     let b = 8;
     let mut results = serde_json::Map::new();
     let variants = [
@@ -59,6 +61,9 @@ fn run(threads: usize) -> Result<(), Box<dyn std::error::Error>> {
         threads
     );
     for (name, quotient, dual) in variants {
+        if !name.contains(only.as_str()) {
+            continue;
+        }
         let mut c = ModelConfig::tiny();
         c.quotient.enabled = quotient;
         let model = QuoVla::new(c, 0, &Device::Cpu)?;

@@ -197,6 +197,22 @@ pub fn exp_f32(x: f32) -> f32 {
 struct GeluTanh;
 struct GeluTanhGrad;
 
+/// GELU (tanh approximation) of one value.
+#[inline]
+pub(crate) fn gelu_tanh_value(x: f32) -> f32 {
+    let t = tanh_via_exp(GELU_K * (x + GELU_C * x * x * x));
+    0.5 * x * (1.0 + t)
+}
+
+/// GELU (tanh approximation) of one value and its derivative.
+#[inline]
+pub(crate) fn gelu_tanh_value_and_slope(x: f32) -> (f32, f32) {
+    let x2 = x * x;
+    let t = tanh_via_exp(GELU_K * (x + GELU_C * x2 * x));
+    let dt = (1.0 - t * t) * GELU_K * (1.0 + 3.0 * GELU_C * x2);
+    (0.5 * x * (1.0 + t), 0.5 * (1.0 + t) + 0.5 * x * dt)
+}
+
 impl CustomOp1 for GeluTanh {
     fn name(&self) -> &'static str {
         "quovla-gelu-tanh"
@@ -205,8 +221,7 @@ impl CustomOp1 for GeluTanh {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         unary_fwd(s, l, self.name(), PAR_ELEMENTS, |x, y| {
             for (y, &x) in y.iter_mut().zip(x) {
-                let t = tanh_via_exp(GELU_K * (x + GELU_C * x * x * x));
-                *y = 0.5 * x * (1.0 + t);
+                *y = gelu_tanh_value(x);
             }
         })
     }
@@ -232,10 +247,7 @@ impl CustomOp2 for GeluTanhGrad {
     ) -> Result<(CpuStorage, Shape)> {
         binary_fwd(s1, l1, s2, l2, self.name(), PAR_ELEMENTS, |x, g, dx| {
             for ((dx, &x), &g) in dx.iter_mut().zip(x).zip(g) {
-                let x2 = x * x;
-                let t = tanh_via_exp(GELU_K * (x + GELU_C * x2 * x));
-                let dt = (1.0 - t * t) * GELU_K * (1.0 + 3.0 * GELU_C * x2);
-                *dx = g * (0.5 * (1.0 + t) + 0.5 * x * dt);
+                *dx = g * gelu_tanh_value_and_slope(x).1;
             }
         })
     }

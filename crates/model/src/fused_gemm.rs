@@ -20,7 +20,7 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Stora
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-use crate::fused::{column_sums, exp_f32, zeroed};
+use crate::fused::{column_sums, exp_f32, gelu_tanh_value, gelu_tanh_value_and_slope, zeroed};
 
 // ---------------------------------------------------------------------------------------
 // A bounds-checked view of `gemm::gemm`
@@ -339,6 +339,184 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
 }
 
 // ---------------------------------------------------------------------------------------
+// Gated GELU (Gemma's MLP before its down projection)
+
+/// `gelu_tanh(x·W_gateᵀ) ⊙ (x·W_upᵀ)`. Composed, that is four graph nodes as wide as the MLP
+/// (two projections, the GELU, the product); here one, with both pre-activations kept for the
+/// backward pass.
+struct GatedGelu {
+    /// `(x·W_gateᵀ, x·W_upᵀ)`, `[rows, mlp]` each, from the forward pass.
+    pre: Mutex<Option<(Vec<f32>, Vec<f32>)>>,
+}
+
+impl CustomOp3 for GatedGelu {
+    fn name(&self) -> &'static str {
+        "quovla-gated-gelu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+        us: &CpuStorage,
+        ul: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        const OP: &str = "gated-gelu";
+        let (x, wg, wu) = (
+            cpu_slice(xs, xl, OP)?,
+            cpu_slice(gs, gl, OP)?,
+            cpu_slice(us, ul, OP)?,
+        );
+        let (mlp, width) = gl.shape().dims2()?;
+        let Some((&x_width, lead)) = xl.dims().split_last() else {
+            candle_core::bail!("gated-gelu: a scalar input");
+        };
+        if x_width != width || ul.dims() != gl.dims() {
+            candle_core::bail!(
+                "gated-gelu: input {:?}, gate {:?}, up {:?}",
+                xl.dims(),
+                gl.dims(),
+                ul.dims()
+            );
+        }
+        let rows: usize = lead.iter().product();
+        let x_mat = Mat::rows(x, rows, width)?;
+        let mut a = zeroed(rows * mlp);
+        matmul(
+            &mut a,
+            false,
+            x_mat,
+            Mat::rows(wg, mlp, width)?.t(),
+            1.0,
+            ALL_THREADS,
+        )?;
+        let mut b = zeroed(rows * mlp);
+        matmul(
+            &mut b,
+            false,
+            x_mat,
+            Mat::rows(wu, mlp, width)?.t(),
+            1.0,
+            ALL_THREADS,
+        )?;
+        let mut h = zeroed(rows * mlp);
+        h.par_chunks_mut(ELEMENTS_PER_TASK)
+            .zip(
+                a.par_chunks(ELEMENTS_PER_TASK)
+                    .zip(b.par_chunks(ELEMENTS_PER_TASK)),
+            )
+            .for_each(|(h, (a, b))| {
+                for ((h, &a), &b) in h.iter_mut().zip(a).zip(b) {
+                    *h = gelu_tanh_value(a) * b;
+                }
+            });
+        *self.pre.lock().map_err(|_| poisoned("gated-gelu"))? = Some((a, b));
+        let mut shape = lead.to_vec();
+        shape.push(mlp);
+        Ok((CpuStorage::F32(h), Shape::from(shape)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wg: &Tensor,
+        wu: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        const OP: &str = "gated-gelu backward";
+        let grad = grad.contiguous()?;
+        let (mlp, width) = wg.dims2()?;
+        let rows: usize = x.dims()[..x.rank().saturating_sub(1)].iter().product();
+        let guard = self.pre.lock().map_err(|_| poisoned("gated-gelu"))?;
+        let Some((a, b)) = guard.as_ref() else {
+            candle_core::bail!("gated-gelu backward before its forward pass");
+        };
+        // da = g ⊙ b ⊙ gelu'(a), db = g ⊙ gelu(a), in one pass.
+        let (mut da, mut db) = (zeroed(rows * mlp), zeroed(rows * mlp));
+        with_data(&grad, OP, |g| {
+            da.par_chunks_mut(ELEMENTS_PER_TASK)
+                .zip(db.par_chunks_mut(ELEMENTS_PER_TASK))
+                .zip(g.par_chunks(ELEMENTS_PER_TASK))
+                .zip(
+                    a.par_chunks(ELEMENTS_PER_TASK)
+                        .zip(b.par_chunks(ELEMENTS_PER_TASK)),
+                )
+                .for_each(|(((da, db), g), (a, b))| {
+                    for ((((da, db), &g), &a), &b) in
+                        da.iter_mut().zip(db.iter_mut()).zip(g).zip(a).zip(b)
+                    {
+                        let (value, slope) = gelu_tanh_value_and_slope(a);
+                        *da = g * b * slope;
+                        *db = g * value;
+                    }
+                });
+            Ok(())
+        })?;
+        drop(guard);
+        let (dx, dwg, dwu) = with_data(x, OP, |xs| {
+            with_data(wg, OP, |wgs| {
+                with_data(wu, OP, |wus| {
+                    let (da_mat, db_mat) = (Mat::rows(&da, rows, mlp)?, Mat::rows(&db, rows, mlp)?);
+                    let dx = if x.track_op() {
+                        let mut dx = zeroed(rows * width);
+                        matmul(
+                            &mut dx,
+                            false,
+                            da_mat,
+                            Mat::rows(wgs, mlp, width)?,
+                            1.0,
+                            ALL_THREADS,
+                        )?;
+                        matmul(
+                            &mut dx,
+                            true,
+                            db_mat,
+                            Mat::rows(wus, mlp, width)?,
+                            1.0,
+                            ALL_THREADS,
+                        )?;
+                        Some(dx)
+                    } else {
+                        None
+                    };
+                    let x_mat = Mat::rows(xs, rows, width)?;
+                    let mut dwg = zeroed(mlp * width);
+                    matmul(&mut dwg, false, da_mat.t(), x_mat, 1.0, ALL_THREADS)?;
+                    let mut dwu = zeroed(mlp * width);
+                    matmul(&mut dwu, false, db_mat.t(), x_mat, 1.0, ALL_THREADS)?;
+                    Ok((dx, dwg, dwu))
+                })
+            })
+        })?;
+        let device = x.device();
+        Ok((
+            dx.map(|dx| Tensor::from_vec(dx, x.shape(), device))
+                .transpose()?,
+            Some(Tensor::from_vec(dwg, wg.shape(), device)?),
+            Some(Tensor::from_vec(dwu, wu.shape(), device)?),
+        ))
+    }
+}
+
+/// Elements per parallel task of the elementwise passes.
+const ELEMENTS_PER_TASK: usize = 1 << 14;
+
+/// `gelu_tanh(x·W_gateᵀ) ⊙ (x·W_upᵀ)` for `x [.., in]`, `w_gate`, `w_up [mlp, in]`, fused (f32
+/// on the CPU; see [`crate::ops::gated_gelu`]).
+pub fn gated_gelu(x: &Tensor, w_gate: &Tensor, w_up: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(
+        &w_gate.contiguous()?,
+        &w_up.contiguous()?,
+        GatedGelu {
+            pre: Mutex::new(None),
+        },
+    )
+}
+
+// ---------------------------------------------------------------------------------------
 // Attention
 
 /// `softmax(q·kᵀ/√hd + mask)·v` per head, the query heads that share a key/value head
@@ -528,7 +706,7 @@ impl CustomOp3 for Attention {
                     }
                 }
             });
-        *self.probs.lock().map_err(|_| poisoned())? = Some(probs);
+        *self.probs.lock().map_err(|_| poisoned("attention"))? = Some(probs);
         Ok((
             CpuStorage::F32(y),
             Shape::from((dims.batch, dims.q_len, row)),
@@ -546,7 +724,7 @@ impl CustomOp3 for Attention {
         const OP: &str = "attention backward";
         let dims = AttentionDims::new(q.layout(), k.layout(), v.layout())?;
         let grad = grad.contiguous()?;
-        let guard = self.probs.lock().map_err(|_| poisoned())?;
+        let guard = self.probs.lock().map_err(|_| poisoned("attention"))?;
         let Some(probs) = guard.as_ref() else {
             candle_core::bail!("attention backward before its forward pass");
         };
@@ -603,8 +781,10 @@ impl CustomOp3 for Attention {
     }
 }
 
-fn poisoned() -> candle_core::Error {
-    candle_core::Error::Msg("attention: a thread panicked while holding the probabilities".into())
+fn poisoned(op: &str) -> candle_core::Error {
+    candle_core::Error::Msg(format!(
+        "{op}: a thread panicked while holding its saved activations"
+    ))
 }
 
 /// Softmax of one row in place, the max subtracted first.

@@ -441,9 +441,12 @@ impl QuoVla {
     }
 
     fn geglu(&self, h: &Tensor, l: &str) -> Result<Tensor> {
-        let gate = ops::gelu_tanh(&self.lin(h, &format!("{l}.mlp.gate_proj"), false)?)?;
-        let up = self.lin(h, &format!("{l}.mlp.up_proj"), false)?;
-        self.lin(&(gate * up)?, &format!("{l}.mlp.down_proj"), false)
+        let hidden = ops::gated_gelu(
+            h,
+            self.p(&format!("{l}.mlp.gate_proj.weight"))?,
+            self.p(&format!("{l}.mlp.up_proj.weight"))?,
+        )?;
+        self.lin(&hidden, &format!("{l}.mlp.down_proj"), false)
     }
 
     /// The quotient block over `H`: `(H̃, stats)`. With the block disabled, `H̃ = H`.

@@ -49,6 +49,23 @@ pub fn linear_composed(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Ten
     }
 }
 
+/// Gemma's gated MLP before the down projection: `gelu_tanh(x·W_gateᵀ) ⊙ (x·W_upᵀ)`.
+pub fn gated_gelu(x: &Tensor, w_gate: &Tensor, w_up: &Tensor) -> Result<Tensor> {
+    if [x, w_gate, w_up].iter().all(|t| fused::applies(t))
+        && x.rank() >= 1
+        && w_gate.rank() == 2
+        && w_gate.dims() == w_up.dims()
+    {
+        return fused_gemm::gated_gelu(x, w_gate, w_up);
+    }
+    gated_gelu_composed(x, w_gate, w_up)
+}
+
+/// [`gated_gelu`] as two linear layers, a GELU and a product.
+pub fn gated_gelu_composed(x: &Tensor, w_gate: &Tensor, w_up: &Tensor) -> Result<Tensor> {
+    gelu_tanh(&linear_composed(x, w_gate, None)?)? * linear_composed(x, w_up, None)?
+}
+
 /// Softmax over the last axis. The max is subtracted for stability and detached: the
 /// softmax is invariant to it, so its gradient contribution is exactly zero anyway.
 pub fn softmax_last(x: &Tensor) -> Result<Tensor> {

@@ -427,3 +427,29 @@ fn head_split_matches_reshape_transpose_copy() {
         assert_eq!(max_rel_diff(&gf[0], &gc[0]), 0.0, "{name}");
     }
 }
+
+#[test]
+fn gated_gelu_matches_composed() {
+    let mut rng = Rng::new(34);
+    for x_dims in [vec![3, 7], vec![2, 5, 7], vec![300, 7]] {
+        let x = random(&mut rng, &x_dims);
+        let wg = random(&mut rng, &[11, 7]);
+        let wu = random(&mut rng, &[11, 7]);
+        let run = |fused_path: bool| {
+            move |t: &[Tensor]| {
+                let op = if fused_path {
+                    fused_gemm::gated_gelu
+                } else {
+                    ops::gated_gelu_composed
+                };
+                op(&t[0], &t[1], &t[2]).unwrap()
+            }
+        };
+        check_all(
+            &format!("gated gelu {x_dims:?}"),
+            &[x, wg, wu],
+            &run(true),
+            &run(false),
+        );
+    }
+}
