@@ -422,6 +422,77 @@ impl CustomOp2 for NormalizeGrad {
     }
 }
 
+/// [`Normalize`] followed by a per-column gain `g [C]`: `y = x̂ ⊙ g`, one graph node instead
+/// of two. Its backward recomputes `x̂` and reuses the kernels above (none of them graph nodes):
+/// `dg = Σ_rows grad ⊙ x̂`, `dx` = the normalization's backward of `grad ⊙ g`.
+struct NormalizeScaled {
+    eps: f32,
+    centre: bool,
+}
+
+impl CustomOp2 for NormalizeScaled {
+    fn name(&self) -> &'static str {
+        if self.centre {
+            "quovla-layer-norm-gain"
+        } else {
+            "quovla-rms-norm-gain"
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s1, l1, self.name())?;
+        let g = slice(s2, l2, self.name())?;
+        let c = last_dim(l1);
+        if l2.dims() != [c] {
+            candle_core::bail!("{}: gain {:?} for rows of {c}", self.name(), l2.dims());
+        }
+        let (eps, centre) = (self.eps, self.centre);
+        Ok((
+            CpuStorage::F32(rows_map(x, c, |x, y| {
+                let (mean, r) = row_moments(x, eps, centre);
+                for ((y, &x), &g) in y.iter_mut().zip(x).zip(g) {
+                    *y = (x - mean) * r * g;
+                }
+            })),
+            l1.shape().clone(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        g: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (eps, centre) = (self.eps, self.centre);
+        let grad = grad.contiguous()?;
+        let normalized = x.apply_op1_no_bwd(&Normalize { eps, centre })?;
+        let dg = grad.apply_op2_no_bwd(&normalized, &ColumnDot)?;
+        let scaled = grad.apply_op2_no_bwd(g, &ScaleColumns)?;
+        let dx = x.apply_op2_no_bwd(&scaled, &NormalizeGrad { eps, centre })?;
+        Ok((Some(dx), Some(dg)))
+    }
+}
+
+/// `rms_normalize(x) ⊙ g` (`centre` false) or `layer_normalize(x) ⊙ g` (`centre` true) for a
+/// gain `g [C]`, fused (f32 on the CPU).
+pub fn normalize_scaled(x: &Tensor, g: &Tensor, eps: f64, centre: bool) -> Result<Tensor> {
+    x.contiguous()?.apply_op2(
+        &g.contiguous()?,
+        NormalizeScaled {
+            eps: eps as f32,
+            centre,
+        },
+    )
+}
+
 /// `x / sqrt(mean(x²) + eps)` over the last axis, fused (`x` f32 on the CPU).
 pub fn rms_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Normalize {

@@ -453,3 +453,35 @@ fn gated_gelu_matches_composed() {
         );
     }
 }
+
+#[test]
+fn normalization_with_a_gain_matches_the_two_step_form() {
+    let mut rng = Rng::new(35);
+    for x_dims in [vec![3, 7], vec![2, 5, 64], vec![300, 96]] {
+        let c = *x_dims.last().unwrap();
+        let x = random(&mut rng, &x_dims);
+        let g = random(&mut rng, &[c]);
+        for centre in [false, true] {
+            let run = |fused_path: bool| {
+                move |t: &[Tensor]| {
+                    if fused_path {
+                        fused::normalize_scaled(&t[0], &t[1], 1e-6, centre).unwrap()
+                    } else {
+                        let n = if centre {
+                            ops::layer_normalize_composed(&t[0], 1e-6)
+                        } else {
+                            ops::rms_normalize_composed(&t[0], 1e-6)
+                        };
+                        n.unwrap().broadcast_mul(&t[1]).unwrap()
+                    }
+                }
+            };
+            check_all(
+                &format!("normalize {x_dims:?} centre {centre} with a gain"),
+                &[x.clone(), g.clone()],
+                &run(true),
+                &run(false),
+            );
+        }
+    }
+}
