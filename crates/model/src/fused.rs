@@ -446,11 +446,15 @@ impl CustomOp2 for NormalizeScaled {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = slice(s1, l1, self.name())?;
-        let g = slice(s2, l2, self.name())?;
+        let x = slice(s1, l1, CustomOp2::name(self))?;
+        let g = slice(s2, l2, CustomOp2::name(self))?;
         let c = last_dim(l1);
         if l2.dims() != [c] {
-            candle_core::bail!("{}: gain {:?} for rows of {c}", self.name(), l2.dims());
+            candle_core::bail!(
+                "{}: gain {:?} for rows of {c}",
+                CustomOp2::name(self),
+                l2.dims()
+            );
         }
         let (eps, centre) = (self.eps, self.centre);
         Ok((
@@ -481,16 +485,77 @@ impl CustomOp2 for NormalizeScaled {
     }
 }
 
+/// With a bias `b [C]` as the third input: `y = x̂ ⊙ g + b` (LayerNorm), `db = Σ_rows grad`.
+impl CustomOp3 for NormalizeScaled {
+    fn name(&self) -> &'static str {
+        "quovla-layer-norm-affine"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s1, l1, "norm-affine")?;
+        let g = slice(s2, l2, "norm-affine")?;
+        let b = slice(s3, l3, "norm-affine")?;
+        let c = last_dim(l1);
+        if l2.dims() != [c] || l3.dims() != [c] {
+            candle_core::bail!(
+                "norm-affine: gain {:?} and bias {:?} for rows of {c}",
+                l2.dims(),
+                l3.dims()
+            );
+        }
+        let (eps, centre) = (self.eps, self.centre);
+        Ok((
+            CpuStorage::F32(rows_map(x, c, |x, y| {
+                let (mean, r) = row_moments(x, eps, centre);
+                for (((y, &x), &g), &b) in y.iter_mut().zip(x).zip(g).zip(b) {
+                    *y = (x - mean) * r * g + b;
+                }
+            })),
+            l1.shape().clone(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        g: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dg) = CustomOp2::bwd(self, x, g, res, grad)?;
+        let db = grad.contiguous()?.apply_op1_no_bwd(&ColumnSum)?;
+        Ok((dx, dg, Some(db)))
+    }
+}
+
 /// `rms_normalize(x) ⊙ g` (`centre` false) or `layer_normalize(x) ⊙ g` (`centre` true) for a
-/// gain `g [C]`, fused (f32 on the CPU).
-pub fn normalize_scaled(x: &Tensor, g: &Tensor, eps: f64, centre: bool) -> Result<Tensor> {
-    x.contiguous()?.apply_op2(
-        &g.contiguous()?,
-        NormalizeScaled {
-            eps: eps as f32,
-            centre,
-        },
-    )
+/// gain `g [C]`, plus a bias `b [C]` when given, fused (f32 on the CPU).
+pub fn normalize_scaled(
+    x: &Tensor,
+    g: &Tensor,
+    b: Option<&Tensor>,
+    eps: f64,
+    centre: bool,
+) -> Result<Tensor> {
+    let op = NormalizeScaled {
+        eps: eps as f32,
+        centre,
+    };
+    match b {
+        Some(b) => x
+            .contiguous()?
+            .apply_op3(&g.contiguous()?, &b.contiguous()?, op),
+        None => x.contiguous()?.apply_op2(&g.contiguous()?, op),
+    }
 }
 
 /// `x / sqrt(mean(x²) + eps)` over the last axis, fused (`x` f32 on the CPU).
@@ -885,4 +950,98 @@ impl CustomOp1 for Heads {
 /// Splits `x [B, L, H·hd]` into heads `[B, H, L, hd]`, fused (f32 on the CPU).
 pub fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Heads { heads, split: true })
+}
+
+// ---------------------------------------------------------------------------------------
+// The gated straight-through estimator
+
+/// `Ĥ = Q_b(H) + (g·H − sg(g·H))` with the quantized `Q_b(H)` given (it never carries a
+/// gradient): forward exactly `Q_b(H)`, backward `dH = g·grad`, `dg = Σ grad ⊙ H`. Composed
+/// that is three graph nodes as large as `H` and a strided single-threaded reduction for `dg`.
+struct StraightThrough;
+
+/// `g · grad` for a one-element `g`.
+struct ScaleBy;
+
+impl CustomOp3 for StraightThrough {
+    fn name(&self) -> &'static str {
+        "quovla-straight-through"
+    }
+
+    fn cpu_fwd(
+        &self,
+        _s1: &CpuStorage,
+        l1: &Layout,
+        _s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l3.shape() != l1.shape() || l2.shape().elem_count() != 1 {
+            candle_core::bail!(
+                "straight-through: h {:?}, g {:?}, quantized {:?}",
+                l1.dims(),
+                l2.dims(),
+                l3.dims()
+            );
+        }
+        let q = slice(s3, l3, self.name())?;
+        Ok((
+            CpuStorage::F32(rows_map(q, last_dim(l3), |q, y| y.copy_from_slice(q))),
+            l1.shape().clone(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        h: &Tensor,
+        g: &Tensor,
+        _q: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dh = grad.apply_op2_no_bwd(&g.contiguous()?, &ScaleBy)?;
+        // Per-column sums of grad ⊙ H in fixed blocks, then those in order: deterministic.
+        let dg = grad
+            .apply_op2_no_bwd(h, &ColumnDot)?
+            .sum_all()?
+            .reshape(g.shape())?;
+        Ok((Some(dh), Some(dg), None))
+    }
+}
+
+impl CustomOp2 for ScaleBy {
+    fn name(&self) -> &'static str {
+        "quovla-scale-by"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s1, l1, self.name())?;
+        let &[g] = slice(s2, l2, self.name())? else {
+            candle_core::bail!("scale-by: a factor of {:?}", l2.dims());
+        };
+        Ok((
+            CpuStorage::F32(rows_map(x, last_dim(l1), |x, y| {
+                for (y, &x) in y.iter_mut().zip(x) {
+                    *y = g * x;
+                }
+            })),
+            l1.shape().clone(),
+        ))
+    }
+}
+
+/// The gated straight-through estimator's `Ĥ` from `h`, the gate `g` (one element) and the
+/// quantized `q = Q_b(h)` (detached), fused (f32 on the CPU; see
+/// [`crate::quotient::gated_ste`]).
+pub fn straight_through(h: &Tensor, g: &Tensor, q: &Tensor) -> Result<Tensor> {
+    h.contiguous()?
+        .apply_op3(&g.contiguous()?, &q.detach().contiguous()?, StraightThrough)
 }

@@ -102,15 +102,15 @@ pub fn rms_normalize_composed(x: &Tensor, eps: f64) -> Result<Tensor> {
 pub fn gemma_rms_norm(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
     let gain = (w + 1.0)?;
     if fused::applies(x) && fused::applies(&gain) && gain.rank() == 1 {
-        return fused::normalize_scaled(x, &gain, eps, false);
+        return fused::normalize_scaled(x, &gain, None, eps, false);
     }
     scale_columns(&rms_normalize(x, eps)?, &gain)
 }
 
 /// LayerNorm over the last axis with gain and bias (population variance, as PyTorch).
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
-    if fused::applies(x) && fused::applies(w) && w.rank() == 1 {
-        return add_bias(&fused::normalize_scaled(x, w, eps, true)?, b);
+    if [x, w, b].iter().all(|t| fused::applies(t)) && w.rank() == 1 && b.rank() == 1 {
+        return fused::normalize_scaled(x, w, Some(b), eps, true);
     }
     add_bias(&scale_columns(&layer_normalize(x, eps)?, w)?, b)
 }

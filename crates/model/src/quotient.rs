@@ -5,6 +5,7 @@ use candle_core::{Tensor, D};
 
 use crate::config::{QuotientConfig, Ste};
 use crate::error::Result;
+use crate::fused;
 use crate::ops;
 use crate::params::Params;
 
@@ -51,6 +52,15 @@ pub fn gate_from_alpha(alpha: &Tensor, config: &QuotientConfig) -> Result<Tensor
 /// into `g` is `⟨H_att, upstream⟩`. Returns `(Ĥ, Q_b(H_att))`.
 pub fn gated_ste(h_att: &Tensor, g: &Tensor, bits: u32) -> Result<(Tensor, Tensor)> {
     let q = quantize(h_att, bits)?;
+    if fused::applies(h_att) && fused::applies(g) && g.elem_count() == 1 {
+        return Ok((fused::straight_through(h_att, g, &q)?, q));
+    }
+    gated_ste_composed(h_att, g, q)
+}
+
+/// [`gated_ste`] from candle's ops, given `q = Q_b(H_att)`: the definition, and the path on
+/// other devices.
+pub fn gated_ste_composed(h_att: &Tensor, g: &Tensor, q: Tensor) -> Result<(Tensor, Tensor)> {
     let gh = h_att.broadcast_mul(g)?;
     let h_hat = (&q + (&gh - gh.detach())?)?;
     Ok((h_hat, q))
@@ -202,6 +212,45 @@ mod tests {
         assert!(
             (got - want).abs() <= 1e-4 * want.abs().max(1.0),
             "{got} vs {want}"
+        );
+    }
+
+    #[test]
+    fn fused_and_composed_ste_agree_on_value_and_gradients() {
+        let d = Device::Cpu;
+        let mut rng = crate::Rng::new(6);
+        let h = Var::from_vec(rng.normal_vec(3 * 5 * 40, 1.0), (3, 5, 40), &d).unwrap();
+        let g = Var::new(&[0.37f32], &d).unwrap();
+        let upstream = Tensor::from_vec(rng.normal_vec(3 * 5 * 40, 1.0), (3, 5, 40), &d).unwrap();
+        let run = |fused_path: bool| {
+            let (h_hat, q) = if fused_path {
+                gated_ste(h.as_tensor(), g.as_tensor(), 8).unwrap()
+            } else {
+                let q = quantize(h.as_tensor(), 8).unwrap();
+                gated_ste_composed(h.as_tensor(), g.as_tensor(), q).unwrap()
+            };
+            let grads = (&h_hat * &upstream)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            (
+                flat(&h_hat),
+                flat(&q),
+                flat(grads.get(h.as_tensor()).unwrap()),
+                flat(grads.get(g.as_tensor()).unwrap())[0],
+            )
+        };
+        let (yf, qf, dhf, dgf) = run(true);
+        let (yc, qc, dhc, dgc) = run(false);
+        assert_eq!(yf, yc, "forward is Q_b exactly on both paths");
+        assert_eq!(qf, qc);
+        assert_eq!(dhf, dhc, "g × upstream exactly");
+        assert!(
+            (dgf - dgc).abs() <= 1e-5 * dgc.abs().max(1.0),
+            "{dgf} vs {dgc}"
         );
     }
 }

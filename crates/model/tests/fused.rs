@@ -465,20 +465,31 @@ fn normalization_with_a_gain_matches_the_two_step_form() {
             let run = |fused_path: bool| {
                 move |t: &[Tensor]| {
                     if fused_path {
-                        fused::normalize_scaled(&t[0], &t[1], 1e-6, centre).unwrap()
+                        fused::normalize_scaled(&t[0], &t[1], t.get(2), 1e-6, centre).unwrap()
                     } else {
                         let n = if centre {
                             ops::layer_normalize_composed(&t[0], 1e-6)
                         } else {
                             ops::rms_normalize_composed(&t[0], 1e-6)
                         };
-                        n.unwrap().broadcast_mul(&t[1]).unwrap()
+                        let y = n.unwrap().broadcast_mul(&t[1]).unwrap();
+                        match t.get(2) {
+                            Some(b) => y.broadcast_add(b).unwrap(),
+                            None => y,
+                        }
                     }
                 }
             };
             check_all(
                 &format!("normalize {x_dims:?} centre {centre} with a gain"),
                 &[x.clone(), g.clone()],
+                &run(true),
+                &run(false),
+            );
+            let b = random(&mut rng, &[c]);
+            check_all(
+                &format!("normalize {x_dims:?} centre {centre} with a gain and a bias"),
+                &[x.clone(), g.clone(), b],
                 &run(true),
                 &run(false),
             );
