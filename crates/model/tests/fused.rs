@@ -419,7 +419,7 @@ fn head_split_matches_reshape_transpose_copy() {
                 op(&t[0], heads).unwrap()
             }
         };
-        let (yf, gf) = values_and_grads(&[x.clone()], &run(true), 8);
+        let (yf, gf) = values_and_grads(std::slice::from_ref(&x), &run(true), 8);
         let (yc, gc) = values_and_grads(&[x], &run(false), 8);
         assert_eq!(yf.dims(), yc.dims(), "{name}");
         // Pure data movement: exactly the same numbers.
