@@ -1,5 +1,5 @@
 //! CPU ops built on matrix products, each one graph node with a hand-written backward: the
-//! linear layer and (grouped-query) attention.
+//! linear layer, Gemma's gated GELU and (grouped-query) attention.
 //!
 //! Composed from candle ops, a linear layer over `[B, L, in]` is five nodes (reshape,
 //! transpose of W, matmul, bias, reshape back) and attention a dozen (head reshapes, QKᵀ,
@@ -61,9 +61,12 @@ impl<'a> Mat<'a> {
     }
 
     fn checked(self) -> Result<Self> {
-        if last_index(self.rows, self.cols, self.row_stride, self.col_stride)
-            .is_some_and(|last| last >= self.data.len())
-        {
+        let inside = match last_index(self.rows, self.cols, self.row_stride, self.col_stride) {
+            Ok(Some(last)) => last < self.data.len(),
+            Ok(None) => true,
+            Err(()) => false,
+        };
+        if !inside {
             candle_core::bail!(
                 "matrix view {}×{} (strides {}, {}) past a slice of {}",
                 self.rows,
@@ -77,9 +80,20 @@ impl<'a> Mat<'a> {
     }
 }
 
-/// The largest index a strided view touches, `None` when it is empty.
-fn last_index(rows: usize, cols: usize, row_stride: usize, col_stride: usize) -> Option<usize> {
-    (rows > 0 && cols > 0).then(|| (rows - 1) * row_stride + (cols - 1) * col_stride)
+/// The largest index a strided view touches: `None` when it is empty, an error when it does
+/// not fit in `usize`.
+fn last_index(
+    rows: usize,
+    cols: usize,
+    row_stride: usize,
+    col_stride: usize,
+) -> std::result::Result<Option<usize>, ()> {
+    if rows == 0 || cols == 0 {
+        return Ok(None);
+    }
+    let along_rows = (rows - 1).checked_mul(row_stride).ok_or(())?;
+    let along_cols = (cols - 1).checked_mul(col_stride).ok_or(())?;
+    along_rows.checked_add(along_cols).map(Some).ok_or(())
 }
 
 /// `dst ← scale · a · b`, or `dst ← dst + scale · a · b` with `accumulate`, for a row-major
@@ -813,4 +827,46 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> R
             probs: Mutex::new(None),
         },
     )
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn views_past_their_slice_and_mismatched_products_are_refused() {
+        let data = [1f32, 2.0, 3.0, 4.0, 5.0, 6.0];
+        assert!(Mat::rows(&data, 2, 3).is_ok());
+        assert!(Mat::rows(&data, 3, 3).is_err(), "needs 9 elements");
+        assert!(
+            Mat::rows(&data, 0, 100).is_ok(),
+            "an empty view touches nothing"
+        );
+        let huge = Mat {
+            data: &data,
+            rows: 2,
+            cols: 2,
+            row_stride: usize::MAX,
+            col_stride: 1,
+        };
+        assert!(
+            huge.checked().is_err(),
+            "an index past usize is refused, not wrapped"
+        );
+        let a = Mat::rows(&data, 2, 3).unwrap();
+        let mut dst = vec![0f32; 4];
+        assert!(
+            matmul(&mut dst, false, a, a, 1.0, Parallelism::None).is_err(),
+            "2×3 by 2×3"
+        );
+        let mut short = vec![0f32; 3];
+        assert!(matmul(&mut short, false, a, a.t(), 1.0, Parallelism::None).is_err());
+        // And a product that fits: [[1,2,3],[4,5,6]]·[[1,2,3],[4,5,6]]ᵀ = [[14,32],[32,77]].
+        matmul(&mut dst, false, a, a.t(), 1.0, Parallelism::None).unwrap();
+        assert_eq!(dst, [14.0, 32.0, 32.0, 77.0]);
+        // Accumulating with a scale: dst + 0.5·(a·aᵀ).
+        matmul(&mut dst, true, a, a.t(), 0.5, Parallelism::None).unwrap();
+        assert_eq!(dst, [21.0, 48.0, 48.0, 115.5]);
+    }
 }
