@@ -113,10 +113,23 @@ fn matmul(
     if b.rows != k {
         candle_core::bail!("matmul: {m}×{k} by {}×{n}", b.rows);
     }
-    if dst.len() != m * n {
+    if m.checked_mul(n) != Some(dst.len()) {
         candle_core::bail!("matmul: destination of {} for {m}×{n}", dst.len());
     }
     let (a, b) = (a.checked()?, b.checked()?);
+    // gemm takes isize strides. A dimension of length 1 never moves along its stride, so any
+    // stride (even one past isize) is replaced by 1 there rather than cast.
+    let stride = |len: usize, stride: usize| -> Result<isize> {
+        if len <= 1 {
+            return Ok(1);
+        }
+        isize::try_from(stride)
+            .map_err(|_| candle_core::Error::Msg(format!("matmul: stride {stride} past isize")))
+    };
+    let (a_rs, a_cs) = (stride(a.rows, a.row_stride)?, stride(a.cols, a.col_stride)?);
+    let (b_rs, b_cs) = (stride(b.rows, b.row_stride)?, stride(b.cols, b.col_stride)?);
+    let dst_rs = isize::try_from(n)
+        .map_err(|_| candle_core::Error::Msg(format!("matmul: {n} columns past isize")))?;
     if m == 0 || n == 0 {
         return Ok(());
     }
@@ -129,7 +142,7 @@ fn matmul(
     // SAFETY: `a` and `b` were checked to stay inside their slices for every (i, j) of their
     // shapes, and `dst` is exactly `m × n`, row-major (distinct elements never alias); gemm
     // reads `a` (m×k), `b` (k×n) and writes only `dst`, and the `&mut` borrow excludes any
-    // other access meanwhile. Strides fit in isize because they index inside live slices.
+    // other access meanwhile. The strides were converted to isize without wrapping.
     unsafe {
         gemm::gemm(
             m,
@@ -137,14 +150,14 @@ fn matmul(
             k,
             dst.as_mut_ptr(),
             1,
-            n as isize,
+            dst_rs,
             accumulate,
             a.data.as_ptr(),
-            a.col_stride as isize,
-            a.row_stride as isize,
+            a_cs,
+            a_rs,
             b.data.as_ptr(),
-            b.col_stride as isize,
-            b.row_stride as isize,
+            b_cs,
+            b_rs,
             1.0,
             scale,
             false,

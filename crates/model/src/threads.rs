@@ -11,11 +11,15 @@
 
 /// Makes candle's elementwise ops run on the calling thread (`CANDLE_NUM_THREADS=1`) and fixes
 /// rayon's thread count (`RAYON_NUM_THREADS`) to the count candle would pick (physical
-/// cores), so rayon's pool and candle's products agree on it, unless the environment sets
-/// either. Call it once at the start of the process, before any tensor op, before
+/// cores, at most the CPUs this process may use), so rayon's pool and candle's products
+/// agree on it, unless the environment sets either; then builds rayon's pool with that count
+/// and an 8 MiB stack per worker. Call it once at the start of the process, before any tensor op, before
 /// [`on_worker`] and before other threads exist. Returns rayon's thread count.
 pub fn share_one_pool() -> usize {
-    let threads = candle_core::utils::get_num_threads();
+    // candle counts the physical cores in /proc/cpuinfo, which ignores CPU affinity and a
+    // container's quota; the standard library's count respects both.
+    let available = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = candle_core::utils::get_num_threads().min(available).max(1);
     // Only the main thread runs at this point (the caller's contract), so changing the
     // environment cannot race with a reader.
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
@@ -24,8 +28,19 @@ pub fn share_one_pool() -> usize {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
     }
-    threads
+    // The whole training run goes onto one of these threads (`on_worker`), and candle's
+    // backward walks the graph recursively: give them the main thread's stack, not rayon's
+    // default 2 MiB. Fails only if the pool already exists, which then keeps its settings.
+    let threads = candle_core::utils::get_num_threads();
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .stack_size(WORKER_STACK)
+        .build_global();
+    rayon::current_num_threads()
 }
+
+/// Stack size of rayon's workers: a Linux main thread's default.
+const WORKER_STACK: usize = 8 << 20;
 
 /// Runs `f` on one of rayon's worker threads, the calling thread waiting for its result.
 ///
