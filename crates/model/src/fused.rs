@@ -21,7 +21,7 @@ pub fn applies(x: &Tensor) -> bool {
 
 /// Elements per parallel task: small tensors stay on one thread (the pool's wake-up costs
 /// more than the work).
-const PAR_ELEMENTS: usize = 1 << 14;
+pub(crate) const PAR_ELEMENTS: usize = 1 << 14;
 
 /// `n` zeros, written in parallel when `n` is large: the kernels' outputs are allocated on
 /// the calling thread, and one thread's memset was a sixth of the main thread's time.
@@ -35,7 +35,7 @@ pub(crate) fn zeroed(n: usize) -> Vec<f32> {
 }
 
 /// The contiguous f32 slice a layout describes, or an error naming the op.
-fn slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &'static str) -> Result<&'a [f32]> {
+pub(crate) fn slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
     let data = storage.as_slice::<f32>()?;
     match layout.contiguous_offsets() {
         Some((start, end)) => Ok(&data[start..end]),
@@ -678,6 +678,31 @@ pub fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
 /// over row blocks.
 struct AddBias;
 
+/// `y[r, c] = f(x[r, c], v[c])` for `x [.., C]` and a per-column vector `v [C]` (a bias, a
+/// gain: `vector` names it in the error for a `v` of another shape).
+fn per_column_fwd(
+    op: &str,
+    vector: &str,
+    (xs, xl): (&CpuStorage, &Layout),
+    (vs, vl): (&CpuStorage, &Layout),
+    f: impl Fn(f32, f32) -> f32 + Sync,
+) -> Result<(CpuStorage, Shape)> {
+    let x = slice(xs, xl, op)?;
+    let v = slice(vs, vl, op)?;
+    let c = last_dim(xl);
+    if vl.dims() != [c] {
+        candle_core::bail!("{op}: {vector} {:?} for rows of {c}", vl.dims());
+    }
+    Ok((
+        CpuStorage::F32(rows_map(x, c, |x, y| {
+            for ((y, &x), &v) in y.iter_mut().zip(x).zip(v) {
+                *y = f(x, v);
+            }
+        })),
+        xl.shape().clone(),
+    ))
+}
+
 /// Column sums of `g [rows, C]` into `[C]`.
 struct ColumnSum;
 
@@ -697,20 +722,7 @@ impl CustomOp2 for AddBias {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = slice(s1, l1, self.name())?;
-        let b = slice(s2, l2, self.name())?;
-        let c = last_dim(l1);
-        if l2.dims() != [c] {
-            candle_core::bail!("add-bias: bias {:?} for rows of {c}", l2.dims());
-        }
-        Ok((
-            CpuStorage::F32(rows_map(x, c, |x, y| {
-                for ((y, &x), &b) in y.iter_mut().zip(x).zip(b) {
-                    *y = x + b;
-                }
-            })),
-            l1.shape().clone(),
-        ))
+        per_column_fwd(self.name(), "bias", (s1, l1), (s2, l2), |x, b| x + b)
     }
 
     fn bwd(
@@ -807,20 +819,7 @@ impl CustomOp2 for ScaleColumns {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = slice(s1, l1, self.name())?;
-        let g = slice(s2, l2, self.name())?;
-        let c = last_dim(l1);
-        if l2.dims() != [c] {
-            candle_core::bail!("scale-columns: gain {:?} for rows of {c}", l2.dims());
-        }
-        Ok((
-            CpuStorage::F32(rows_map(x, c, |x, y| {
-                for ((y, &x), &g) in y.iter_mut().zip(x).zip(g) {
-                    *y = x * g;
-                }
-            })),
-            l1.shape().clone(),
-        ))
+        per_column_fwd(self.name(), "gain", (s1, l1), (s2, l2), |x, g| x * g)
     }
 
     fn bwd(

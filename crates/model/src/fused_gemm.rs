@@ -20,7 +20,9 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Stora
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-use crate::fused::{column_sums, exp_f32, gelu_tanh_value, gelu_tanh_value_and_slope, zeroed};
+use crate::fused::{
+    column_sums, exp_f32, gelu_tanh_value, gelu_tanh_value_and_slope, slice, zeroed, PAR_ELEMENTS,
+};
 
 // ---------------------------------------------------------------------------------------
 // A bounds-checked view of `gemm::gemm`
@@ -173,13 +175,11 @@ fn matmul(
 /// small ones).
 const ALL_THREADS: Parallelism = Parallelism::Rayon(0);
 
-/// The contiguous f32 data of a tensor's storage, or an error naming the op.
-fn cpu_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
-    let data = storage.as_slice::<f32>()?;
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&data[start..end]),
-        None => candle_core::bail!("{op}: input is not contiguous"),
-    }
+/// `scale · a · b` into a fresh row-major buffer, on all threads.
+fn product(a: Mat<'_>, b: Mat<'_>, scale: f32) -> Result<Vec<f32>> {
+    let mut dst = zeroed(a.rows * b.cols);
+    matmul(&mut dst, false, a, b, scale, ALL_THREADS)?;
+    Ok(dst)
 }
 
 /// Runs `f` on the contiguous f32 data of `t` (a backward pass receives tensors, not
@@ -187,7 +187,7 @@ fn cpu_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&
 fn with_data<R>(t: &Tensor, op: &str, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     let (storage, layout) = t.storage_and_layout();
     match &*storage {
-        Storage::Cpu(cpu) => f(cpu_slice(cpu, layout, op)?),
+        Storage::Cpu(cpu) => f(slice(cpu, layout, op)?),
         _ => candle_core::bail!("{op}: not on the CPU"),
     }
 }
@@ -205,8 +205,8 @@ impl Linear {
         b: Option<(&CpuStorage, &Layout)>,
     ) -> Result<(CpuStorage, Shape)> {
         const OP: &str = "linear";
-        let xs = cpu_slice(x.0, x.1, OP)?;
-        let ws = cpu_slice(w.0, w.1, OP)?;
+        let xs = slice(x.0, x.1, OP)?;
+        let ws = slice(w.0, w.1, OP)?;
         let (out, width) = w.1.shape().dims2()?;
         let Some((&x_width, lead)) = x.1.dims().split_last() else {
             candle_core::bail!("linear: a scalar input");
@@ -219,7 +219,7 @@ impl Linear {
         // it, so the output is written once, not zeroed, filled and added to.
         let mut y = match b {
             Some((bs, bl)) => {
-                let bias = cpu_slice(bs, bl, OP)?;
+                let bias = slice(bs, bl, OP)?;
                 if bias.len() != out {
                     candle_core::bail!("linear: bias of {} for {out} outputs", bias.len());
                 }
@@ -259,29 +259,11 @@ impl Linear {
             with_data(x, OP, |xs| {
                 with_data(w, OP, |ws| {
                     let g_mat = Mat::rows(g, rows, out)?;
-                    let dx = if x.track_op() {
-                        let mut dx = zeroed(rows * width);
-                        matmul(
-                            &mut dx,
-                            false,
-                            g_mat,
-                            Mat::rows(ws, out, width)?,
-                            1.0,
-                            ALL_THREADS,
-                        )?;
-                        Some(dx)
-                    } else {
-                        None
-                    };
-                    let mut dw = zeroed(out * width);
-                    matmul(
-                        &mut dw,
-                        false,
-                        g_mat.t(),
-                        Mat::rows(xs, rows, width)?,
-                        1.0,
-                        ALL_THREADS,
-                    )?;
+                    let dx = x
+                        .track_op()
+                        .then(|| product(g_mat, Mat::rows(ws, out, width)?, 1.0))
+                        .transpose()?;
+                    let dw = product(g_mat.t(), Mat::rows(xs, rows, width)?, 1.0)?;
                     let db = with_bias.then(|| column_sums(g, out));
                     Ok((dx, dw, db))
                 })
@@ -391,11 +373,7 @@ impl CustomOp3 for GatedGelu {
         ul: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         const OP: &str = "gated-gelu";
-        let (x, wg, wu) = (
-            cpu_slice(xs, xl, OP)?,
-            cpu_slice(gs, gl, OP)?,
-            cpu_slice(us, ul, OP)?,
-        );
+        let (x, wg, wu) = (slice(xs, xl, OP)?, slice(gs, gl, OP)?, slice(us, ul, OP)?);
         let (mlp, width) = gl.shape().dims2()?;
         let Some((&x_width, lead)) = xl.dims().split_last() else {
             candle_core::bail!("gated-gelu: a scalar input");
@@ -410,30 +388,11 @@ impl CustomOp3 for GatedGelu {
         }
         let rows: usize = lead.iter().product();
         let x_mat = Mat::rows(x, rows, width)?;
-        let mut a = zeroed(rows * mlp);
-        matmul(
-            &mut a,
-            false,
-            x_mat,
-            Mat::rows(wg, mlp, width)?.t(),
-            1.0,
-            ALL_THREADS,
-        )?;
-        let mut b = zeroed(rows * mlp);
-        matmul(
-            &mut b,
-            false,
-            x_mat,
-            Mat::rows(wu, mlp, width)?.t(),
-            1.0,
-            ALL_THREADS,
-        )?;
+        let a = product(x_mat, Mat::rows(wg, mlp, width)?.t(), 1.0)?;
+        let b = product(x_mat, Mat::rows(wu, mlp, width)?.t(), 1.0)?;
         let mut h = zeroed(rows * mlp);
-        h.par_chunks_mut(ELEMENTS_PER_TASK)
-            .zip(
-                a.par_chunks(ELEMENTS_PER_TASK)
-                    .zip(b.par_chunks(ELEMENTS_PER_TASK)),
-            )
+        h.par_chunks_mut(PAR_ELEMENTS)
+            .zip(a.par_chunks(PAR_ELEMENTS).zip(b.par_chunks(PAR_ELEMENTS)))
             .for_each(|(h, (a, b))| {
                 for ((h, &a), &b) in h.iter_mut().zip(a).zip(b) {
                     *h = gelu_tanh_value(a) * b;
@@ -464,13 +423,10 @@ impl CustomOp3 for GatedGelu {
         // da = g ⊙ b ⊙ gelu'(a), db = g ⊙ gelu(a), in one pass.
         let (mut da, mut db) = (zeroed(rows * mlp), zeroed(rows * mlp));
         with_data(&grad, OP, |g| {
-            da.par_chunks_mut(ELEMENTS_PER_TASK)
-                .zip(db.par_chunks_mut(ELEMENTS_PER_TASK))
-                .zip(g.par_chunks(ELEMENTS_PER_TASK))
-                .zip(
-                    a.par_chunks(ELEMENTS_PER_TASK)
-                        .zip(b.par_chunks(ELEMENTS_PER_TASK)),
-                )
+            da.par_chunks_mut(PAR_ELEMENTS)
+                .zip(db.par_chunks_mut(PAR_ELEMENTS))
+                .zip(g.par_chunks(PAR_ELEMENTS))
+                .zip(a.par_chunks(PAR_ELEMENTS).zip(b.par_chunks(PAR_ELEMENTS)))
                 .for_each(|(((da, db), g), (a, b))| {
                     for ((((da, db), &g), &a), &b) in
                         da.iter_mut().zip(db.iter_mut()).zip(g).zip(a).zip(b)
@@ -488,15 +444,7 @@ impl CustomOp3 for GatedGelu {
                 with_data(wu, OP, |wus| {
                     let (da_mat, db_mat) = (Mat::rows(&da, rows, mlp)?, Mat::rows(&db, rows, mlp)?);
                     let dx = if x.track_op() {
-                        let mut dx = zeroed(rows * width);
-                        matmul(
-                            &mut dx,
-                            false,
-                            da_mat,
-                            Mat::rows(wgs, mlp, width)?,
-                            1.0,
-                            ALL_THREADS,
-                        )?;
+                        let mut dx = product(da_mat, Mat::rows(wgs, mlp, width)?, 1.0)?;
                         matmul(
                             &mut dx,
                             true,
@@ -510,10 +458,8 @@ impl CustomOp3 for GatedGelu {
                         None
                     };
                     let x_mat = Mat::rows(xs, rows, width)?;
-                    let mut dwg = zeroed(mlp * width);
-                    matmul(&mut dwg, false, da_mat.t(), x_mat, 1.0, ALL_THREADS)?;
-                    let mut dwu = zeroed(mlp * width);
-                    matmul(&mut dwu, false, db_mat.t(), x_mat, 1.0, ALL_THREADS)?;
+                    let dwg = product(da_mat.t(), x_mat, 1.0)?;
+                    let dwu = product(db_mat.t(), x_mat, 1.0)?;
                     Ok((dx, dwg, dwu))
                 })
             })
@@ -527,9 +473,6 @@ impl CustomOp3 for GatedGelu {
         ))
     }
 }
-
-/// Elements per parallel task of the elementwise passes.
-const ELEMENTS_PER_TASK: usize = 1 << 14;
 
 /// `gelu_tanh(x·W_gateᵀ) ⊙ (x·W_upᵀ)` for `x [.., in]`, `w_gate`, `w_up [mlp, in]`, fused (f32
 /// on the CPU; see [`crate::ops::gated_gelu`]).
@@ -681,11 +624,7 @@ impl CustomOp3 for Attention {
     ) -> Result<(CpuStorage, Shape)> {
         const OP: &str = "attention";
         let dims = AttentionDims::new(ql, kl, vl)?;
-        let (q, k, v) = (
-            cpu_slice(qs, ql, OP)?,
-            cpu_slice(ks, kl, OP)?,
-            cpu_slice(vs, vl, OP)?,
-        );
+        let (q, k, v) = (slice(qs, ql, OP)?, slice(ks, kl, OP)?, slice(vs, vl, OP)?);
         let (rows, lk, hd) = (dims.group_rows(), dims.k_len, dims.head_dim);
         let kv_block = lk * hd;
         let par = dims.parallelism();

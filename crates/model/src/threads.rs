@@ -31,6 +31,7 @@ pub fn share_one_pool() -> usize {
     // The whole training run goes onto one of these threads (`on_worker`), and candle's
     // backward walks the graph recursively: give them the main thread's stack, not rayon's
     // default 2 MiB. Fails only if the pool already exists, which then keeps its settings.
+    // The count candle's products will ask rayon for: the one set above, or the environment's.
     let threads = candle_core::utils::get_num_threads();
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)

@@ -316,17 +316,12 @@ fn linear_matches_composed_with_and_without_bias() {
             let b = random(&mut rng, &[13]);
             let inputs = if bias { vec![x, w, b] } else { vec![x, w] };
             let name = format!("linear {x_dims:?} bias {bias}");
-            let run = |fused_path: bool| {
-                move |t: &[Tensor]| {
-                    let op = if fused_path {
-                        fused_gemm::linear
-                    } else {
-                        ops::linear_composed
-                    };
-                    op(&t[0], &t[1], t.get(2)).unwrap()
-                }
-            };
-            check_all(&name, &inputs, &run(true), &run(false));
+            check_all(
+                &name,
+                &inputs,
+                &|t| fused_gemm::linear(&t[0], &t[1], t.get(2)).unwrap(),
+                &|t| ops::linear_composed(&t[0], &t[1], t.get(2)).unwrap(),
+            );
         }
     }
     // A transposed (non-contiguous) input takes the same path through a copy.
@@ -378,21 +373,11 @@ fn attention_matches_composed_grouped_masked_and_unmasked() {
             ("per key", Some(&key_mask)),
         ] {
             let name = format!("attention b{b} hq{hq} hkv{hkv} lq{lq} lk{lk} hd{hd} mask {masked}");
-            let run = |fused_path: bool| {
-                move |t: &[Tensor]| {
-                    let op = if fused_path {
-                        fused_gemm::attention
-                    } else {
-                        ops::attention_composed
-                    };
-                    op(&t[0], &t[1], &t[2], m).unwrap()
-                }
-            };
             check_all(
                 &name,
                 &[q.clone(), k.clone(), v.clone()],
-                &run(true),
-                &run(false),
+                &|t| fused_gemm::attention(&t[0], &t[1], &t[2], m).unwrap(),
+                &|t| ops::attention_composed(&t[0], &t[1], &t[2], m).unwrap(),
             );
         }
     }
@@ -409,18 +394,16 @@ fn head_split_matches_reshape_transpose_copy() {
     ] {
         let x = random(&mut rng, &dims);
         let name = format!("split heads {dims:?} into {heads}");
-        let run = |fused_path: bool| {
-            move |t: &[Tensor]| {
-                let op = if fused_path {
-                    fused::split_heads
-                } else {
-                    ops::split_heads_composed
-                };
-                op(&t[0], heads).unwrap()
-            }
-        };
-        let (yf, gf) = values_and_grads(std::slice::from_ref(&x), &run(true), 8);
-        let (yc, gc) = values_and_grads(&[x], &run(false), 8);
+        let (yf, gf) = values_and_grads(
+            std::slice::from_ref(&x),
+            &|t| fused::split_heads(&t[0], heads).unwrap(),
+            8,
+        );
+        let (yc, gc) = values_and_grads(
+            &[x],
+            &|t| ops::split_heads_composed(&t[0], heads).unwrap(),
+            8,
+        );
         assert_eq!(yf.dims(), yc.dims(), "{name}");
         // Pure data movement: exactly the same numbers.
         assert_eq!(max_rel_diff(&yf, &yc), 0.0, "{name}");
@@ -435,21 +418,11 @@ fn gated_gelu_matches_composed() {
         let x = random(&mut rng, &x_dims);
         let wg = random(&mut rng, &[11, 7]);
         let wu = random(&mut rng, &[11, 7]);
-        let run = |fused_path: bool| {
-            move |t: &[Tensor]| {
-                let op = if fused_path {
-                    fused_gemm::gated_gelu
-                } else {
-                    ops::gated_gelu_composed
-                };
-                op(&t[0], &t[1], &t[2]).unwrap()
-            }
-        };
         check_all(
             &format!("gated gelu {x_dims:?}"),
             &[x, wg, wu],
-            &run(true),
-            &run(false),
+            &|t| fused_gemm::gated_gelu(&t[0], &t[1], &t[2]).unwrap(),
+            &|t| ops::gated_gelu_composed(&t[0], &t[1], &t[2]).unwrap(),
         );
     }
 }
@@ -462,36 +435,33 @@ fn normalization_with_a_gain_matches_the_two_step_form() {
         let x = random(&mut rng, &x_dims);
         let g = random(&mut rng, &[c]);
         for centre in [false, true] {
-            let run = |fused_path: bool| {
-                move |t: &[Tensor]| {
-                    if fused_path {
-                        fused::normalize_scaled(&t[0], &t[1], t.get(2), 1e-6, centre).unwrap()
-                    } else {
-                        let n = if centre {
-                            ops::layer_normalize_composed(&t[0], 1e-6)
-                        } else {
-                            ops::rms_normalize_composed(&t[0], 1e-6)
-                        };
-                        let y = n.unwrap().broadcast_mul(&t[1]).unwrap();
-                        match t.get(2) {
-                            Some(b) => y.broadcast_add(b).unwrap(),
-                            None => y,
-                        }
-                    }
+            let fused_path = |t: &[Tensor]| {
+                fused::normalize_scaled(&t[0], &t[1], t.get(2), 1e-6, centre).unwrap()
+            };
+            let two_step = |t: &[Tensor]| {
+                let n = if centre {
+                    ops::layer_normalize_composed(&t[0], 1e-6)
+                } else {
+                    ops::rms_normalize_composed(&t[0], 1e-6)
+                };
+                let y = n.unwrap().broadcast_mul(&t[1]).unwrap();
+                match t.get(2) {
+                    Some(b) => y.broadcast_add(b).unwrap(),
+                    None => y,
                 }
             };
             check_all(
                 &format!("normalize {x_dims:?} centre {centre} with a gain"),
                 &[x.clone(), g.clone()],
-                &run(true),
-                &run(false),
+                &fused_path,
+                &two_step,
             );
             let b = random(&mut rng, &[c]);
             check_all(
                 &format!("normalize {x_dims:?} centre {centre} with a gain and a bias"),
                 &[x.clone(), g.clone(), b],
-                &run(true),
-                &run(false),
+                &fused_path,
+                &two_step,
             );
         }
     }
