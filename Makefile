@@ -1,10 +1,12 @@
 # quovla — the jobs a user and CI run. `make test` is what CI gates on.
 CARGO ?= cargo
 VENV ?= .venv
+# The real openpi-client for the serve tests, in a venv of its own (it pins numpy < 2).
+OPENPI_VENV ?= .venv-openpi
 PYTHON := $(VENV)/bin/python
 FIXTURES := fixtures
 
-.PHONY: all build test rust-test peer-test lint fmt demo convert validate chunk train sample venv fixtures bench
+.PHONY: all build test rust-test peer-test lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench
 OUT ?= out
 QUOVLA := $${CARGO_TARGET_DIR:-target}/release/quovla
 
@@ -45,6 +47,10 @@ train: build
 sample: build
 	$(QUOVLA) sample --checkpoint $(OUT)/demo-run --dataset $(OUT)/fixtures-chunks
 
+## The demo's policy behind openpi's WebSocket protocol on port 8000 (docs/serve.md), until Ctrl-C.
+serve: build
+	$(QUOVLA) serve --checkpoint $(OUT)/demo-run
+
 ## Everything CI checks: formatting, lints, Rust tests, and the peer tests against Python readers/writers.
 test: lint rust-test peer-test
 
@@ -62,9 +68,17 @@ $(VENV)/.installed: tests/requirements.txt
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check -r tests/requirements.txt
 	touch $@
 
-peer-test: venv
+openpi-venv: $(OPENPI_VENV)/.installed
+
+$(OPENPI_VENV)/.installed: tests/serve/requirements.txt
+	python3 -m venv $(OPENPI_VENV)
+	$(OPENPI_VENV)/bin/pip install --quiet --disable-pip-version-check -r tests/serve/requirements.txt
+	touch $@
+
+peer-test: venv openpi-venv
 	$(CARGO) build -p quovla
-	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla $(PYTHON) -m pytest -q tests/peer
+	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla QUOVLA_OPENPI_PYTHON=$(OPENPI_VENV)/bin/python \
+		$(PYTHON) -m pytest -q tests/peer
 
 fixtures: venv
 	$(PYTHON) tools/gen_fixtures.py --out $(FIXTURES)

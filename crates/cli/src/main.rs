@@ -14,6 +14,7 @@ mod chunk_cmd;
 mod convert;
 mod inspect;
 mod objective_cmd;
+mod serve_cmd;
 mod stats_cmd;
 mod timefmt;
 mod train_cmd;
@@ -72,6 +73,8 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Sample an un-normalized action chunk for a dataset frame from a checkpoint.
     Sample(train_cmd::SampleArgs),
+    /// Serve a checkpoint over openpi's WebSocket policy protocol (openpi_client connects).
+    Serve(serve_cmd::ServeArgs),
 }
 
 fn main() -> ExitCode {
@@ -92,6 +95,7 @@ fn main() -> ExitCode {
         Command::Objective(args) => objective_cmd::run(&args),
         Command::Train(args) => train_cmd::run_train(&args),
         Command::Sample(args) => train_cmd::run_sample(&args),
+        Command::Serve(args) => serve_cmd::run(&args),
     };
     match result {
         Ok(code) => code,

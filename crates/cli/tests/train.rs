@@ -241,3 +241,220 @@ fn bad_train_configs_fail_naming_the_key() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("cuda"));
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+/// Starts `quovla serve` on a free port; returns the child and its address.
+fn serve(run: &Path) -> (std::process::Child, String) {
+    use std::io::BufRead;
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_quovla"))
+        .args(["serve", "--checkpoint", &s(run), "--port", "0", "--stats-every", "0"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .trim()
+        .strip_prefix("listening on ws://")
+        .unwrap_or_else(|| panic!("quovla serve printed {line:?}"))
+        .to_string();
+    (child, addr)
+}
+
+fn u8_array(img: &image::RgbImage) -> quovla_serve::msgpack::Value {
+    use quovla_serve::msgpack::Value;
+    let (w, h) = img.dimensions();
+    let key = |k: &str| Value::Bin(k.as_bytes().to_vec());
+    Value::Map(vec![
+        (key("__ndarray__"), Value::Bool(true)),
+        (key("data"), Value::Bin(img.as_raw().clone())),
+        (key("dtype"), Value::Str("|u1".into())),
+        (
+            key("shape"),
+            Value::Array(vec![
+                Value::UInt(h.into()),
+                Value::UInt(w.into()),
+                Value::UInt(3),
+            ]),
+        ),
+    ])
+}
+
+fn max_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
+    assert_eq!((a.len(), a[0].len()), (b.len(), b[0].len()));
+    a.iter()
+        .flatten()
+        .zip(b.iter().flatten())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn a_served_policy_answers_as_it_samples_alone_and_in_batches() {
+    use quovla_serve::msgpack::{decode, encode, Value};
+    use quovla_train::policy::{dataset_frame, CameraImage, Observation, Policy};
+    use std::io::{Read, Write};
+    use tungstenite::Message;
+
+    let root = temp("serve");
+    let data = chunks(&root);
+    let cfg = config(&root, &data, "run", "sample_steps = 3");
+    quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
+    let run = root.join("run");
+
+    // Three rows of one validation episode, as a robot would send them: decoded pixels and
+    // a raw state (here the stored values; any numbers are normalized the same way).
+    let policy = Policy::load(&run, &candle_core::Device::Cpu).unwrap();
+    let first = dataset_frame(&policy, &data, None, None).unwrap();
+    let observations: Vec<Observation> = [0, 3, 7]
+        .iter()
+        .map(|&f| {
+            let frame = dataset_frame(&policy, &data, Some(first.episode), Some(f)).unwrap();
+            let images = frame
+                .images
+                .iter()
+                .map(|img| match img {
+                    Some(CameraImage::Encoded(b)) => Some(CameraImage::Rgb(
+                        image::load_from_memory(b).unwrap().to_rgb8(),
+                    )),
+                    other => other.clone(),
+                })
+                .collect();
+            Observation {
+                images,
+                state: frame.state[..policy.shape().state_dim].to_vec(),
+                prompt: frame.prompt,
+            }
+        })
+        .collect();
+    let alone: Vec<Vec<Vec<f32>>> = observations
+        .iter()
+        .enumerate()
+        .map(|(i, o)| policy.sample(o, 100 + i as u64).unwrap())
+        .collect();
+    let prepared: Vec<_> = observations
+        .iter()
+        .map(|o| policy.prepare(o).unwrap())
+        .collect();
+    let batch: Vec<_> = prepared
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (p, 100 + i as u64))
+        .collect();
+    let together = policy.sample_batch(&batch).unwrap();
+    for (a, b) in alone.iter().zip(&together) {
+        assert!(max_diff(a, b) <= 1e-5, "batched differs by {}", max_diff(a, b));
+    }
+    assert!(max_diff(&alone[0], &alone[1]) > 1e-3, "different rows, different chunks");
+
+    let (mut child, addr) = serve(&run);
+    // Plain HTTP: the health check, garbage, and a request head that never ends.
+    let http = |bytes: &[u8]| -> String {
+        let mut c = std::net::TcpStream::connect(&addr).unwrap();
+        c.set_read_timeout(Some(std::time::Duration::from_secs(30)))
+            .unwrap();
+        let _ = c.write_all(bytes);
+        let mut out = Vec::new();
+        let _ = c.read_to_end(&mut out);
+        String::from_utf8_lossy(&out).into_owned()
+    };
+    let health = http(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n");
+    assert!(
+        health.starts_with("HTTP/1.1 200") && health.ends_with("\r\n\r\nOK\n"),
+        "{health}"
+    );
+    assert!(http(b"\x16\x03\x01garbage\r\n\r\n").starts_with("HTTP/1.1 400"));
+    let endless: Vec<u8> = b"GET / HTTP/1.1\r\n"
+        .iter()
+        .copied()
+        .chain(std::iter::repeat_n(b'x', 40_000))
+        .collect();
+    assert_eq!(http(&endless), "", "an endless head is dropped unanswered");
+
+    // Three clients at once, each with its own row and seed: each gets its row's chunk.
+    let answers: Vec<Vec<Vec<f32>>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = observations
+            .iter()
+            .enumerate()
+            .map(|(i, obs)| {
+                let addr = addr.clone();
+                scope.spawn(move || {
+                    let (mut ws, _) = tungstenite::connect(format!("ws://{addr}/")).unwrap();
+                    let meta = match ws.read().unwrap() {
+                        Message::Binary(b) => decode(&b).unwrap(),
+                        other => panic!("metadata: {other:?}"),
+                    };
+                    assert_eq!(meta.get("action_horizon").and_then(Value::as_i64), Some(50));
+                    assert_eq!(meta.get("checkpoint_step").and_then(Value::as_i64), Some(4));
+                    let state: Vec<Value> = obs.state.iter().map(|&x| Value::F32(x)).collect();
+                    let mut entries = vec![
+                        ("observation/state", Value::Array(state)),
+                        ("prompt", Value::Str(obs.prompt.clone())),
+                        ("seed", Value::UInt(100 + i as u64)),
+                    ];
+                    let keys = ["observation/image", "observation/wrist_image"];
+                    for (key, img) in keys.iter().zip(&obs.images) {
+                        if let Some(CameraImage::Rgb(rgb)) = img {
+                            entries.push((key, u8_array(rgb)));
+                        }
+                    }
+                    let mut frame = Vec::new();
+                    encode(&Value::map(entries), &mut frame);
+                    ws.send(Message::binary(frame)).unwrap();
+                    let reply = match ws.read().unwrap() {
+                        Message::Binary(b) => decode(&b).unwrap(),
+                        other => panic!("reply: {other:?}"),
+                    };
+                    let actions = quovla_serve::numpy::NdArray::from_value(
+                        reply.get("actions").unwrap(),
+                    )
+                    .unwrap();
+                    assert_eq!(actions.shape, [50, 7]);
+                    let flat = actions.to_f64();
+                    ws.close(None).unwrap();
+                    flat.chunks(7)
+                        .map(|r| r.iter().map(|&x| x as f32).collect())
+                        .collect()
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (a, b) in alone.iter().zip(&answers) {
+        assert!(max_diff(a, b) <= 1e-5, "served differs by {}", max_diff(a, b));
+    }
+
+    // SIGTERM: an open client is closed with 1001 and the server exits 0.
+    let (mut ws, _) = tungstenite::connect(format!("ws://{addr}/")).unwrap();
+    ws.read().unwrap();
+    let status = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let close = loop {
+        match ws.read() {
+            Ok(Message::Close(frame)) => break frame,
+            Ok(_) => continue,
+            Err(e) => panic!("no close frame before {e}"),
+        }
+    };
+    assert_eq!(
+        close.map(|f| u16::from(f.code)),
+        Some(1001),
+        "closed as going away"
+    );
+    let exit = child.wait().unwrap();
+    let mut log = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut log)
+        .unwrap();
+    assert!(exit.success(), "{exit:?}: {log}");
+    assert!(log.contains("shut down; 3 requests (0 errors)"), "{log}");
+    std::fs::remove_dir_all(&root).unwrap();
+}

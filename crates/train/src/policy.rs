@@ -5,25 +5,47 @@ use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use quovla_dataset::{ChunkDataset, Split};
-use quovla_model::{PrefixInput, QuoVla, Rng, Tokenizer};
+use quovla_model::{PrefixInput, QuoVla, Rng, Tokenizer, Tokens};
 use quovla_stats::Normalizer;
 
 use crate::checkpoint::Checkpoint;
 use crate::config::TrainConfig;
 use crate::error::{CandleExt, Error, Result};
-use crate::loader::{preprocess_image, DataShape};
+use crate::loader::{preprocess_image, preprocess_rgb, DataShape};
 use crate::trainer::{model_config, tokenizer};
+
+/// A camera frame as it reaches the policy.
+#[derive(Debug, Clone)]
+pub enum CameraImage {
+    /// Encoded PNG/JPEG bytes (a dataset cell).
+    Encoded(Vec<u8>),
+    /// Decoded 8-bit RGB pixels of any size (a robot's or a simulator's array).
+    Rgb(image::RgbImage),
+}
 
 /// One observation as a robot gives it.
 #[derive(Debug, Clone)]
 pub struct Observation {
-    /// Per camera of the policy (in [`Policy::cameras`] order): encoded PNG/JPEG bytes, or
-    /// `None` when that camera has no image.
-    pub images: Vec<Option<Vec<u8>>>,
+    /// Per camera of the policy (in [`Policy::cameras`] order), or `None` when that camera
+    /// has no image (masked out, as in training).
+    pub images: Vec<Option<CameraImage>>,
     /// The raw (un-normalized) state, `state_dim` values.
     pub state: Vec<f32>,
     /// The task prompt.
     pub prompt: String,
+}
+
+/// One observation after the work that needs no model: images resized with padding and
+/// scaled to `[-1, 1]`, the prompt tokenized, the state normalized and padded. Made by
+/// [`Policy::prepare`] on any thread (a server's connection threads), sampled in batches by
+/// [`Policy::sample_batch`].
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    /// Per camera, CHW values of the model's square side, or `None` when absent.
+    images: Vec<Option<Vec<f32>>>,
+    tokens: Tokens,
+    /// Normalized, zero-padded to `max_dim`.
+    state: Vec<f32>,
 }
 
 /// A checkpoint ready to sample from.
@@ -94,10 +116,36 @@ impl Policy {
         &self.shape
     }
 
+    /// Euler steps of one sampled chunk.
+    pub fn sample_steps(&self) -> usize {
+        self.config.sample_steps
+    }
+
     /// The un-normalized action chunk `[horizon][action_dim]` for one observation; `seed`
     /// picks the initial noise.
     pub fn sample(&self, obs: &Observation, seed: u64) -> Result<Vec<Vec<f32>>> {
-        let mut padded = vec![0f32; self.shape.max_dim];
+        let prepared = self.prepare(obs)?;
+        let mut chunks = self.sample_batch(&[(&prepared, seed)])?;
+        Ok(chunks.remove(0))
+    }
+
+    /// As [`Policy::sample`] with the state already normalized and padded (a chunk-dataset
+    /// row).
+    pub fn sample_normalized(
+        &self,
+        images: &[Option<CameraImage>],
+        state: &[f32],
+        prompt: &str,
+        seed: u64,
+    ) -> Result<Vec<Vec<f32>>> {
+        let prepared = self.prepare_normalized(images, state, prompt)?;
+        let mut chunks = self.sample_batch(&[(&prepared, seed)])?;
+        Ok(chunks.remove(0))
+    }
+
+    /// The model-free part of [`Policy::sample`]: checks the state's length, normalizes it
+    /// with the checkpoint's norm stats, then [`Policy::prepare_normalized`].
+    pub fn prepare(&self, obs: &Observation) -> Result<Prepared> {
         if obs.state.len() != self.shape.state_dim {
             return Err(Error::Options(format!(
                 "the state has {} values, the policy takes {}",
@@ -105,38 +153,95 @@ impl Policy {
                 self.shape.state_dim
             )));
         }
+        let mut padded = vec![0f32; self.shape.max_dim];
         self.state_norm
             .normalize_into(&obs.state, &mut padded[..self.shape.state_dim])?;
-        self.sample_normalized(&obs.images, &padded, &obs.prompt, seed)
+        self.prepare_normalized(&obs.images, &padded, &obs.prompt)
     }
 
-    /// As [`Policy::sample`] with the state already normalized and padded (a chunk-dataset
-    /// row).
-    pub fn sample_normalized(
+    /// Resizes and scales the images, tokenizes the prompt (with the state for π0.5's
+    /// format) and pads the normalized state, as the training loader does without
+    /// augmentation.
+    pub fn prepare_normalized(
         &self,
-        images: &[Option<Vec<u8>>],
+        images: &[Option<CameraImage>],
         state: &[f32],
         prompt: &str,
-        seed: u64,
-    ) -> Result<Vec<Vec<f32>>> {
+    ) -> Result<Prepared> {
+        let side = self.config.image_size();
+        if images.len() != self.shape.cameras.len() {
+            return Err(Error::Options(format!(
+                "{} images for {} cameras ({})",
+                images.len(),
+                self.shape.cameras.len(),
+                self.shape.cameras.join(", ")
+            )));
+        }
+        let pixels = self
+            .shape
+            .cameras
+            .iter()
+            .zip(images)
+            .map(|(camera, img)| {
+                let px = match img {
+                    None => return Ok(None),
+                    Some(CameraImage::Encoded(bytes)) => preprocess_image(bytes, side),
+                    Some(CameraImage::Rgb(rgb)) => preprocess_rgb(rgb, side),
+                };
+                px.map(Some)
+                    .map_err(|e| Error::Options(format!("camera {camera}: {e}")))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let real_state = &state[..self.shape.state_dim.min(state.len())];
+        let format = match self.config.prompt_format {
+            crate::config::PromptFormat::Pi05 => quovla_model::PromptFormat::Pi05,
+            crate::config::PromptFormat::Plain => quovla_model::PromptFormat::Plain,
+        };
+        let tokens = self.tokenizer.encode(
+            prompt,
+            Some(real_state),
+            format,
+            self.model.config().max_token_len,
+        )?;
+        let mut padded = vec![0f32; self.shape.max_dim];
+        for (p, &v) in padded.iter_mut().zip(state) {
+            *p = v;
+        }
+        Ok(Prepared {
+            images: pixels,
+            tokens,
+            state: padded,
+        })
+    }
+
+    /// One un-normalized action chunk per prepared observation, sampled together as one
+    /// batch; each observation's noise comes from its own seed, as [`Policy::sample`] draws
+    /// it.
+    pub fn sample_batch(&self, batch: &[(&Prepared, u64)]) -> Result<Vec<Vec<Vec<f32>>>> {
+        if batch.is_empty() {
+            return Ok(Vec::new());
+        }
         let device = self.model.device();
-        let prefix = self.prefix_input(images, state, prompt)?;
-        let (t, d) = (self.shape.horizon, self.shape.max_dim);
-        let noise = Tensor::from_vec(
-            Rng::derive(seed, "sample").normal_vec(t * d, 1.0),
-            (1, t, d),
-            device,
-        )
-        .ctx(|| "noise".into())?;
+        let prefix = self.batch_input(batch.iter().map(|(p, _)| *p))?;
+        let (b, t, d) = (batch.len(), self.shape.horizon, self.shape.max_dim);
+        let mut noise = Vec::with_capacity(b * t * d);
+        for (_, seed) in batch {
+            noise.extend(Rng::derive(*seed, "sample").normal_vec(t * d, 1.0));
+        }
+        let noise = Tensor::from_vec(noise, (b, t, d), device).ctx(|| "noise".into())?;
         let actions = self
             .model
             .sample_actions(&prefix, &noise, self.config.sample_steps)?;
         let rows = actions
-            .squeeze(0)
-            .and_then(|a| a.to_vec2::<f32>())
+            .to_vec3::<f32>()
             .ctx(|| "reading actions".into())?;
         rows.iter()
-            .map(|r| Ok(self.action_norm.denormalize(r)?))
+            .map(|chunk| {
+                chunk
+                    .iter()
+                    .map(|r| Ok(self.action_norm.denormalize(r)?))
+                    .collect()
+            })
             .collect()
     }
 
@@ -149,62 +254,50 @@ impl Policy {
     /// padded): decoded and resized images, the tokenized prompt, the state tensor.
     pub fn prefix_input(
         &self,
-        images: &[Option<Vec<u8>>],
+        images: &[Option<CameraImage>],
         state: &[f32],
         prompt: &str,
     ) -> Result<PrefixInput> {
+        let prepared = self.prepare_normalized(images, state, prompt)?;
+        self.batch_input(std::iter::once(&prepared))
+    }
+
+    /// Stacks prepared observations into the model's batch input; an absent image is `-1`
+    /// everywhere (black) and masked out.
+    fn batch_input<'a>(&self, batch: impl Iterator<Item = &'a Prepared>) -> Result<PrefixInput> {
         let device = self.model.device();
-        let side = self.config.image_size();
-        if images.len() != self.shape.cameras.len() {
-            return Err(Error::Options(format!(
-                "{} images for {} cameras ({})",
-                images.len(),
-                self.shape.cameras.len(),
-                self.shape.cameras.join(", ")
-            )));
+        let side = self.config.image_size() as usize;
+        let cameras = self.shape.cameras.len();
+        let mut pixels = vec![Vec::new(); cameras];
+        let mut masks = vec![Vec::new(); cameras];
+        let (mut tokens, mut states) = (Vec::new(), Vec::new());
+        for prepared in batch {
+            for (c, img) in prepared.images.iter().enumerate() {
+                match img {
+                    Some(px) => pixels[c].extend_from_slice(px),
+                    None => pixels[c].extend(std::iter::repeat_n(-1.0f32, 3 * side * side)),
+                }
+                masks[c].push(img.is_some());
+            }
+            tokens.push(prepared.tokens.clone());
+            states.extend_from_slice(&prepared.state);
         }
-        let mut tensors = Vec::new();
-        let mut masks = Vec::new();
-        for (camera, img) in self.shape.cameras.iter().zip(images) {
-            let (px, present) = match img {
-                Some(bytes) => (
-                    preprocess_image(bytes, side)
-                        .map_err(|e| Error::Options(format!("camera {camera}: {e}")))?,
-                    true,
-                ),
-                None => (vec![-1.0; 3 * (side as usize).pow(2)], false),
-            };
-            tensors.push(
-                Tensor::from_vec(px, (1, 3, side as usize, side as usize), device)
-                    .ctx(|| "image tensor".into())?,
-            );
-            masks.push(vec![present]);
-        }
-        let real_state = &state[..self.shape.state_dim.min(state.len())];
-        let format = match self.config.prompt_format {
-            crate::config::PromptFormat::Pi05 => quovla_model::PromptFormat::Pi05,
-            crate::config::PromptFormat::Plain => quovla_model::PromptFormat::Plain,
-        };
-        let tokens = vec![self.tokenizer.encode(
-            prompt,
-            Some(real_state),
-            format,
-            self.model.config().max_token_len,
-        )?];
-        let mut padded = vec![0f32; self.shape.max_dim];
-        for (p, &v) in padded.iter_mut().zip(state) {
-            *p = v;
-        }
-        let prefix = PrefixInput {
-            images: tensors,
+        let b = tokens.len();
+        let images = pixels
+            .into_iter()
+            .map(|px| {
+                Tensor::from_vec(px, (b, 3, side, side), device).ctx(|| "image tensor".into())
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(PrefixInput {
+            images,
             image_masks: masks,
             tokens,
             state: Some(
-                Tensor::from_vec(padded, (1, self.shape.max_dim), device)
+                Tensor::from_vec(states, (b, self.shape.max_dim), device)
                     .ctx(|| "state tensor".into())?,
             ),
-        };
-        Ok(prefix)
+        })
     }
 }
 
@@ -242,7 +335,7 @@ pub struct DatasetFrame {
     /// Normalized, padded state.
     pub state: Vec<f32>,
     /// Per policy camera, the encoded image.
-    pub images: Vec<Option<Vec<u8>>>,
+    pub images: Vec<Option<CameraImage>>,
     /// Un-normalized ground-truth actions `[horizon][action_dim]` with the pad mask.
     pub actions: Vec<Vec<f32>>,
     /// `action_is_pad`.
@@ -308,7 +401,7 @@ pub fn dataset_frame(
                             .get(c)
                             .and_then(|col| col.get(r))
                             .filter(|b| !b.is_empty())
-                            .map(|b| b.to_vec())
+                            .map(|b| CameraImage::Encoded(b.to_vec()))
                     })
                     .collect();
                 return Ok(DatasetFrame {
