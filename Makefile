@@ -3,6 +3,9 @@ CARGO ?= cargo
 VENV ?= .venv
 # The real openpi-client for the serve tests, in a venv of its own (it pins numpy < 2).
 OPENPI_VENV ?= .venv-openpi
+# Requests of the serve soak in `make test` (the debug binary answers ≈ 7 a second);
+# `SERVE_SOAK=10000 make peer-test` is the full run.
+SERVE_SOAK ?= 2000
 PYTHON := $(VENV)/bin/python
 FIXTURES := fixtures
 
@@ -78,7 +81,7 @@ $(OPENPI_VENV)/.installed: tests/serve/requirements.txt
 peer-test: venv openpi-venv
 	$(CARGO) build -p quovla
 	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla QUOVLA_OPENPI_PYTHON=$(OPENPI_VENV)/bin/python \
-		$(PYTHON) -m pytest -q tests/peer
+		QUOVLA_SERVE_SOAK=$(SERVE_SOAK) $(PYTHON) -m pytest -q tests/peer
 
 fixtures: venv
 	$(PYTHON) tools/gen_fixtures.py --out $(FIXTURES)

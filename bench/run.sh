@@ -14,7 +14,8 @@
 # compared with quovla's over the same prefix; default 500000, 0 = whole file), PY_MAX_SECONDS
 # (the same by time; default 0 = off), SKIP_CAT=1 (no `quovla cat --json` lines), VENV.
 # Training step: SKIP_TRAIN=1 skips bench/run_train_bench.sh (quovla vs PyTorch, tiny preset;
-# its own ROUNDS, ITERS, TORCH_VENV, SKIP_CHECK).
+# its own ROUNDS, ITERS, TORCH_VENV, SKIP_CHECK). Serving: SKIP_SERVE=1 skips
+# bench/run_serve_bench.sh (openpi-client against quovla serve; its own REQUESTS).
 # Convert: CONVERT_S (seconds of the `--large jpeg` log, default 600), CONVERT_JOBS (quovla
 # --jobs and the floor's threads, default 2), CONVERT_REPEAT (runs of quovla convert, median;
 # default 1), PY_WORKERS (also run the Python script with a multiprocessing pool of this many
@@ -141,4 +142,11 @@ if [ "${SKIP_TRAIN:-0}" != 1 ]; then
   # the CPU, plus the cross-check of the objective on one batch (bench/out/train_bench.json).
   log "running the training-step bench (quovla vs PyTorch, tiny preset)"
   bash bench/run_train_bench.sh
+fi
+
+if [ "${SKIP_SERVE:-0}" != 1 ]; then
+  # `quovla serve` through the real openpi-client: latency, the part outside the model, and
+  # throughput with 1, 4 and 16 clients (bench/out/serve.json).
+  log "running the serve bench (openpi-client against quovla serve, tiny demo checkpoint)"
+  bash bench/run_serve_bench.sh
 fi

@@ -266,6 +266,7 @@ def test_healthz_stats_and_plain_http(server):
 
 def test_memory_stays_flat_and_shutdown_is_clean(quovla, trained, spec_and_sample, tmp_path):
     spec, _ = spec_and_sample
+    # `make test` runs 2,000 on the debug binary (about 5 minutes); 10,000 by hand.
     requests = int(os.environ.get("QUOVLA_SERVE_SOAK", "10000"))
     served = start_server(quovla, trained[2], stats_every=1)
     try:

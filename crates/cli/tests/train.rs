@@ -246,7 +246,15 @@ fn bad_train_configs_fail_naming_the_key() {
 fn serve(run: &Path) -> (std::process::Child, String) {
     use std::io::BufRead;
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_quovla"))
-        .args(["serve", "--checkpoint", &s(run), "--port", "0", "--stats-every", "0"])
+        .args([
+            "serve",
+            "--checkpoint",
+            &s(run),
+            "--port",
+            "0",
+            "--stats-every",
+            "0",
+        ])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -345,10 +353,20 @@ fn a_served_policy_answers_as_it_samples_alone_and_in_batches() {
         .collect();
     let together = policy.sample_batch(&batch).unwrap();
     for (a, b) in alone.iter().zip(&together) {
-        assert!(max_diff(a, b) <= 1e-5, "batched differs by {}", max_diff(a, b));
+        assert!(
+            max_diff(a, b) <= 1e-5,
+            "batched differs by {}",
+            max_diff(a, b)
+        );
     }
-    assert!(max_diff(&alone[0], &alone[1]) > 1e-3, "different rows, different chunks");
+    assert!(
+        max_diff(&alone[0], &alone[1]) > 1e-3,
+        "different rows, different chunks"
+    );
 
+    // The checkpoint carries its data shape (policy.json): it serves without its dataset.
+    let moved = root.join("chunks-moved");
+    std::fs::rename(&data, &moved).unwrap();
     let (mut child, addr) = serve(&run);
     // Plain HTTP: the health check, garbage, and a request head that never ends.
     let http = |bytes: &[u8]| -> String {
@@ -407,10 +425,9 @@ fn a_served_policy_answers_as_it_samples_alone_and_in_batches() {
                         Message::Binary(b) => decode(&b).unwrap(),
                         other => panic!("reply: {other:?}"),
                     };
-                    let actions = quovla_serve::numpy::NdArray::from_value(
-                        reply.get("actions").unwrap(),
-                    )
-                    .unwrap();
+                    let actions =
+                        quovla_serve::numpy::NdArray::from_value(reply.get("actions").unwrap())
+                            .unwrap();
                     assert_eq!(actions.shape, [50, 7]);
                     let flat = actions.to_f64();
                     ws.close(None).unwrap();
@@ -423,7 +440,11 @@ fn a_served_policy_answers_as_it_samples_alone_and_in_batches() {
         handles.into_iter().map(|h| h.join().unwrap()).collect()
     });
     for (a, b) in alone.iter().zip(&answers) {
-        assert!(max_diff(a, b) <= 1e-5, "served differs by {}", max_diff(a, b));
+        assert!(
+            max_diff(a, b) <= 1e-5,
+            "served differs by {}",
+            max_diff(a, b)
+        );
     }
 
     // SIGTERM: an open client is closed with 1001 and the server exits 0.

@@ -91,7 +91,8 @@ pub fn percentiles(mut values: Vec<f64>) -> Option<Percentiles> {
         return None;
     }
     values.sort_by(f64::total_cmp);
-    let rank = |p: f64| values[((p * values.len() as f64).ceil() as usize).clamp(1, values.len()) - 1];
+    let rank =
+        |p: f64| values[((p * values.len() as f64).ceil() as usize).clamp(1, values.len()) - 1];
     Some(Percentiles {
         p50: rank(0.50),
         p90: rank(0.90),
@@ -112,6 +113,7 @@ impl std::fmt::Display for Percentiles {
 
 #[cfg(test)]
 mod tests {
+    #![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
     use super::*;
 
     #[test]
@@ -121,7 +123,11 @@ mod tests {
         assert_eq!(percentiles(vec![]), None);
         let mut l = Latency::default();
         for i in 0..(WINDOW + 5) {
-            l.record(Sample { server_ms: i as f64, model_ms: 0.0, queue_ms: 0.0 });
+            l.record(Sample {
+                server_ms: i as f64,
+                model_ms: 0.0,
+                queue_ms: 0.0,
+            });
         }
         let s = l.summary();
         assert_eq!((s.requests, s.window), ((WINDOW + 5) as u64, WINDOW));

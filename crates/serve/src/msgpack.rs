@@ -222,7 +222,12 @@ pub fn encode(value: &Value, out: &mut Vec<u8>) {
             out.extend_from_slice(&v.to_bits().to_be_bytes());
         }
         Value::Str(s) => {
-            encode_len(s.len(), [Some(0xa0), Some(0xd9), Some(0xda), Some(0xdb)], 31, out);
+            encode_len(
+                s.len(),
+                [Some(0xa0), Some(0xd9), Some(0xda), Some(0xdb)],
+                31,
+                out,
+            );
             out.extend_from_slice(s.as_bytes());
         }
         Value::Bin(b) => {
@@ -230,20 +235,35 @@ pub fn encode(value: &Value, out: &mut Vec<u8>) {
             out.extend_from_slice(b);
         }
         Value::Array(items) => {
-            encode_len(items.len(), [Some(0x90), None, Some(0xdc), Some(0xdd)], 15, out);
+            encode_len(
+                items.len(),
+                [Some(0x90), None, Some(0xdc), Some(0xdd)],
+                15,
+                out,
+            );
             for item in items {
                 encode(item, out);
             }
         }
         Value::Map(entries) => {
-            encode_len(entries.len(), [Some(0x80), None, Some(0xde), Some(0xdf)], 15, out);
+            encode_len(
+                entries.len(),
+                [Some(0x80), None, Some(0xde), Some(0xdf)],
+                15,
+                out,
+            );
             for (k, v) in entries {
                 encode(k, out);
                 encode(v, out);
             }
         }
         Value::Ext(kind, data) => {
-            encode_len(data.len(), [None, Some(0xc7), Some(0xc8), Some(0xc9)], 0, out);
+            encode_len(
+                data.len(),
+                [None, Some(0xc7), Some(0xc8), Some(0xc9)],
+                0,
+                out,
+            );
             out.push(*kind as u8);
             out.extend_from_slice(data);
         }
@@ -369,6 +389,7 @@ impl fmt::Display for Value {
 
 #[cfg(test)]
 mod tests {
+    #![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
     use super::*;
 
     fn round_trip(v: Value) {
@@ -379,10 +400,31 @@ mod tests {
 
     #[test]
     fn every_value_survives_encoding() {
-        for v in [0u64, 1, 127, 128, 255, 256, 65535, 65536, u32::MAX as u64 + 1, u64::MAX] {
+        for v in [
+            0u64,
+            1,
+            127,
+            128,
+            255,
+            256,
+            65535,
+            65536,
+            u32::MAX as u64 + 1,
+            u64::MAX,
+        ] {
             round_trip(Value::UInt(v));
         }
-        for v in [-1i64, -32, -33, -128, -129, -32768, -32769, i32::MIN as i64 - 1, i64::MIN] {
+        for v in [
+            -1i64,
+            -32,
+            -33,
+            -128,
+            -129,
+            -32768,
+            -32769,
+            i32::MIN as i64 - 1,
+            i64::MIN,
+        ] {
             round_trip(Value::Int(v));
         }
         round_trip(Value::F32(1.5));
@@ -404,14 +446,20 @@ mod tests {
             &[0xc6, 0xff, 0xff, 0xff, 0xff],
             &[0xdb, 0xff, 0xff, 0xff, 0xff],
         ] {
-            assert!(matches!(decode(frame), Err(DecodeError::Truncated { .. })), "{frame:?}");
+            assert!(
+                matches!(decode(frame), Err(DecodeError::Truncated { .. })),
+                "{frame:?}"
+            );
         }
     }
 
     #[test]
     fn every_cut_of_a_frame_is_an_error_not_a_panic() {
         let v = Value::map([
-            ("a", Value::Array(vec![Value::F64(1.0), Value::Str("yz".into())])),
+            (
+                "a",
+                Value::Array(vec![Value::F64(1.0), Value::Str("yz".into())]),
+            ),
             ("b", Value::Bin(vec![1, 2, 3])),
             ("c", Value::Int(-1000)),
         ]);
@@ -428,7 +476,13 @@ mod tests {
     fn deep_nesting_and_bad_bytes_are_refused() {
         let deep = vec![0x91u8; 10_000];
         assert_eq!(decode(&deep), Err(DecodeError::TooDeep));
-        assert!(matches!(decode(&[0xc1]), Err(DecodeError::BadMarker { .. })));
-        assert!(matches!(decode(&[0xa2, 0xff, 0xfe]), Err(DecodeError::BadUtf8 { .. })));
+        assert!(matches!(
+            decode(&[0xc1]),
+            Err(DecodeError::BadMarker { .. })
+        ));
+        assert!(matches!(
+            decode(&[0xa2, 0xff, 0xfe]),
+            Err(DecodeError::BadUtf8 { .. })
+        ));
     }
 }

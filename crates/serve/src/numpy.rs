@@ -147,9 +147,9 @@ impl NdArray {
                 .ok_or(ArrayError::Field("shape"))?,
             _ => return Err(ArrayError::Field("shape")),
         };
-        let expected = shape
-            .iter()
-            .fold(dtype.size() as u128, |acc, &d| acc.saturating_mul(d as u128));
+        let expected = shape.iter().fold(dtype.size() as u128, |acc, &d| {
+            acc.saturating_mul(d as u128)
+        });
         if expected != data.len() as u128 {
             return Err(ArrayError::Size {
                 bytes: data.len(),
@@ -271,6 +271,7 @@ pub fn generic_scalar(value: &Value) -> Option<f64> {
 
 #[cfg(test)]
 mod tests {
+    #![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
     use super::*;
 
     fn array(dtype: &str, shape: &[u64], data: Vec<u8>) -> Value {
@@ -278,13 +279,21 @@ mod tests {
             ("__ndarray__", Value::Bool(true)),
             ("data", Value::Bin(data)),
             ("dtype", Value::Str(dtype.into())),
-            ("shape", Value::Array(shape.iter().map(|&d| Value::UInt(d)).collect())),
+            (
+                "shape",
+                Value::Array(shape.iter().map(|&d| Value::UInt(d)).collect()),
+            ),
         ])
     }
 
     #[test]
     fn arrays_read_in_every_byte_order_and_type() {
-        let a = NdArray::from_value(&array("<f4", &[2], [1.5f32.to_le_bytes(), (-2f32).to_le_bytes()].concat())).unwrap();
+        let a = NdArray::from_value(&array(
+            "<f4",
+            &[2],
+            [1.5f32.to_le_bytes(), (-2f32).to_le_bytes()].concat(),
+        ))
+        .unwrap();
         assert_eq!(a.to_f64(), vec![1.5, -2.0]);
         let a = NdArray::from_value(&array(">i2", &[1], (-3i16).to_be_bytes().to_vec())).unwrap();
         assert_eq!(a.to_f64(), vec![-3.0]);
@@ -293,17 +302,26 @@ mod tests {
         let a = NdArray::from_value(&array("|u1", &[2, 2], vec![1, 2, 3, 4])).unwrap();
         assert_eq!(a.as_u8(), Some(&[1u8, 2, 3, 4][..]));
         let round = NdArray::from_value(&encode_f32(&[0.25, 8.0], &[1, 2])).unwrap();
-        assert_eq!((round.shape.clone(), round.to_f64()), (vec![1, 2], vec![0.25, 8.0]));
+        assert_eq!(
+            (round.shape.clone(), round.to_f64()),
+            (vec![1, 2], vec![0.25, 8.0])
+        );
     }
 
     #[test]
     fn sizes_dtypes_and_fields_are_checked() {
         let short = NdArray::from_value(&array("<f4", &[3], vec![0; 8]));
-        assert!(matches!(short, Err(ArrayError::Size { expected: 12, .. })), "{short:?}");
+        assert!(
+            matches!(short, Err(ArrayError::Size { expected: 12, .. })),
+            "{short:?}"
+        );
         let huge = NdArray::from_value(&array("<f8", &[u64::MAX, u64::MAX], vec![]));
         assert!(matches!(huge, Err(ArrayError::Size { .. })), "{huge:?}");
         let complex = NdArray::from_value(&array("<c8", &[1], vec![0; 8]));
         assert_eq!(complex, Err(ArrayError::Dtype("<c8".into())));
-        assert_eq!(NdArray::from_value(&Value::UInt(3)), Err(ArrayError::NotAnArray("an integer")));
+        assert_eq!(
+            NdArray::from_value(&Value::UInt(3)),
+            Err(ArrayError::NotAnArray("an integer"))
+        );
     }
 }

@@ -137,7 +137,8 @@ impl ObsMap {
 
     /// The defaults with an obs-map file's overrides.
     pub fn from_toml(text: &str, cameras: &[String]) -> Result<ObsMap, ObsMapError> {
-        let file: ObsMapFile = toml::from_str(text).map_err(|e| ObsMapError::Toml(e.to_string()))?;
+        let file: ObsMapFile =
+            toml::from_str(text).map_err(|e| ObsMapError::Toml(e.to_string()))?;
         ObsMap::from_file(&file, cameras)
     }
 
@@ -230,7 +231,10 @@ pub fn read_observation(root: &Value, map: &ObsMap, state_dim: usize) -> Result<
     if !matches!(root, Value::Map(_)) {
         return Err(obs_error(
             "",
-            format!("the observation must be a map of keys to values, got {}", root.kind()),
+            format!(
+                "the observation must be a map of keys to values, got {}",
+                root.kind()
+            ),
         ));
     }
     let mut images = Vec::with_capacity(map.cameras.len());
@@ -252,7 +256,10 @@ pub fn read_observation(root: &Value, map: &ObsMap, state_dim: usize) -> Result<
     let mut state = Vec::with_capacity(state_dim);
     for key in &map.state {
         let v = lookup(root, key).ok_or_else(|| {
-            obs_error(key, format!("missing: expected the state ({state_dim} values in all)"))
+            obs_error(
+                key,
+                format!("missing: expected the state ({state_dim} values in all)"),
+            )
         })?;
         read_numbers(v, key, &mut state)?;
     }
@@ -267,7 +274,10 @@ pub fn read_observation(root: &Value, map: &ObsMap, state_dim: usize) -> Result<
         Some(Value::Bin(b)) => String::from_utf8(b.clone())
             .map_err(|_| obs_error(&map.prompt, "the prompt bytes are not UTF-8"))?,
         Some(other) => {
-            return Err(obs_error(&map.prompt, format!("expected a string, got {}", other.kind())))
+            return Err(obs_error(
+                &map.prompt,
+                format!("expected a string, got {}", other.kind()),
+            ))
         }
         None => map.default_prompt.clone().ok_or_else(|| {
             obs_error(&map.prompt, "missing: expected the task prompt (a string)")
@@ -280,7 +290,7 @@ pub fn read_observation(root: &Value, map: &ObsMap, state_dim: usize) -> Result<
                 .as_i64()
                 .map(|n| n as f64)
                 .or_else(|| generic_scalar(v))
-                .filter(|n| n.fract() == 0.0 && *n >= 0.0 && *n <= u64::MAX as f64)
+                .filter(|n| n.fract() == 0.0 && (0.0..=u64::MAX as f64).contains(n))
                 .ok_or_else(|| obs_error(&map.seed, "expected a non-negative integer seed"))?;
             Some(n as u64)
         }
@@ -301,8 +311,9 @@ fn read_numbers(v: &Value, key: &str, out: &mut Vec<f32>) -> Result<(), ObsError
     match v {
         Value::Array(items) => {
             for (i, item) in items.iter().enumerate() {
-                let x = number(item)
-                    .ok_or_else(|| obs_error(key, format!("element {i} is {}, not a number", item.kind())))?;
+                let x = number(item).ok_or_else(|| {
+                    obs_error(key, format!("element {i} is {}, not a number", item.kind()))
+                })?;
                 out.push(x as f32);
             }
         }
@@ -319,7 +330,10 @@ fn read_numbers(v: &Value, key: &str, out: &mut Vec<f32>) -> Result<(), ObsError
         }
     }
     if let Some(i) = out[start..].iter().position(|x| !x.is_finite()) {
-        return Err(obs_error(key, format!("value {i} is not finite ({})", out[start + i])));
+        return Err(obs_error(
+            key,
+            format!("value {i} is not finite ({})", out[start + i]),
+        ));
     }
     Ok(())
 }
@@ -359,7 +373,10 @@ pub fn read_image(v: &Value, key: &str) -> Result<RgbImage, ObsError> {
     } else {
         return Err(obs_error(
             key,
-            format!("expected a uint8 or float image, got dtype {}", a.dtype_name),
+            format!(
+                "expected a uint8 or float image, got dtype {}",
+                a.dtype_name
+            ),
         ));
     };
     let hwc = if chw {
@@ -386,7 +403,10 @@ fn float_pixels(values: &[f64], key: &str) -> Result<Vec<u8>, ObsError> {
     let mut hi = f64::NEG_INFINITY;
     for (i, &x) in values.iter().enumerate() {
         if !x.is_finite() {
-            return Err(obs_error(key, format!("pixel value {i} is not finite ({x})")));
+            return Err(obs_error(
+                key,
+                format!("pixel value {i} is not finite ({x})"),
+            ));
         }
         lo = lo.min(x);
         hi = hi.max(x);
@@ -465,7 +485,10 @@ impl Metadata {
         Value::map([
             ("policy", Value::Str("quovla".into())),
             ("action_horizon", Value::UInt(self.action_horizon as u64)),
-            ("model_action_horizon", Value::UInt(self.model_horizon as u64)),
+            (
+                "model_action_horizon",
+                Value::UInt(self.model_horizon as u64),
+            ),
             ("action_dim", Value::UInt(self.action_dim as u64)),
             ("state_dim", Value::UInt(self.state_dim as u64)),
             ("image_size", Value::UInt(u64::from(self.image_size))),
@@ -479,6 +502,7 @@ impl Metadata {
 
 #[cfg(test)]
 mod tests {
+    #![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
     use super::*;
     use crate::numpy::encode_f32;
 
@@ -495,7 +519,10 @@ mod tests {
     }
 
     fn cameras() -> Vec<String> {
-        vec!["observation.images.main".into(), "observation.images.wrist".into()]
+        vec![
+            "observation.images.main".into(),
+            "observation.images.wrist".into(),
+        ]
     }
 
     #[test]
@@ -512,8 +539,14 @@ mod tests {
         assert!(map.cameras[1].optional && !map.cameras[0].optional);
         assert_eq!(map.state, ["a", "b"]);
         let bad = ObsMap::from_toml("[cameras]\nleft = \"x\"\n", &cameras());
-        assert!(matches!(bad, Err(ObsMapError::UnknownCamera(..))), "{bad:?}");
-        assert!(matches!(ObsMap::from_toml("bogus = 1", &cameras()), Err(ObsMapError::Toml(_))));
+        assert!(
+            matches!(bad, Err(ObsMapError::UnknownCamera(..))),
+            "{bad:?}"
+        );
+        assert!(matches!(
+            ObsMap::from_toml("bogus = 1", &cameras()),
+            Err(ObsMapError::Toml(_))
+        ));
     }
 
     #[test]
@@ -522,14 +555,26 @@ mod tests {
         let hwc = read_image(&u8_image(&[1, 2, 3], vec![10, 20, 30, 40, 50, 60]), "k").unwrap();
         let chw = read_image(&u8_image(&[3, 1, 2], vec![10, 40, 20, 50, 30, 60]), "k").unwrap();
         assert_eq!(hwc, chw);
-        let unit: Vec<f32> = [10u8, 20, 30, 40, 50, 60].iter().map(|&p| f32::from(p) / 255.0).collect();
+        let unit: Vec<f32> = [10u8, 20, 30, 40, 50, 60]
+            .iter()
+            .map(|&p| f32::from(p) / 255.0)
+            .collect();
         let from_unit = read_image(&encode_f32(&unit, &[1, 2, 3]), "k").unwrap();
         assert_eq!(from_unit, hwc);
         // Every level survives p / 255 and p / 127.5 - 1 in float32.
-        let all: Vec<f32> = (0..=255u8).flat_map(|p| [f32::from(p) / 255.0; 3]).collect();
+        let all: Vec<f32> = (0..=255u8)
+            .flat_map(|p| [f32::from(p) / 255.0; 3])
+            .collect();
         let levels = read_image(&encode_f32(&all, &[1, 256, 3]), "k").unwrap();
-        assert!(levels.as_raw().chunks(3).enumerate().all(|(p, px)| px[0] as usize == p));
-        let signed: Vec<f32> = [0u8, 255, 128, 1, 2, 3].iter().map(|&p| f32::from(p) / 127.5 - 1.0).collect();
+        assert!(levels
+            .as_raw()
+            .chunks(3)
+            .enumerate()
+            .all(|(p, px)| px[0] as usize == p));
+        let signed: Vec<f32> = [0u8, 255, 128, 1, 2, 3]
+            .iter()
+            .map(|&p| f32::from(p) / 127.5 - 1.0)
+            .collect();
         let from_signed = read_image(&encode_f32(&signed, &[1, 2, 3]), "k").unwrap();
         assert_eq!(from_signed.as_raw(), &[0, 255, 128, 1, 2, 3]);
     }
@@ -559,12 +604,19 @@ mod tests {
             ("seed", Value::UInt(9)),
         ]);
         let req = read_observation(&obs, &map, 2).unwrap();
-        assert_eq!((req.observation.state.clone(), req.seed), (vec![1.0, 2.0], Some(9)));
+        assert_eq!(
+            (req.observation.state.clone(), req.seed),
+            (vec![1.0, 2.0], Some(9))
+        );
         assert_eq!(req.observation.prompt, "go");
         let e = read_observation(&obs, &map, 3).unwrap_err();
-        assert!(e.message.contains("2 state values, the policy takes 3"), "{e}");
+        assert!(
+            e.message.contains("2 state values, the policy takes 3"),
+            "{e}"
+        );
         let nan = Value::map([("observation/state", encode_f32(&[f32::NAN], &[1]))]);
-        let e = read_numbers(nan.get("observation/state").unwrap(), "s", &mut Vec::new()).unwrap_err();
+        let e =
+            read_numbers(nan.get("observation/state").unwrap(), "s", &mut Vec::new()).unwrap_err();
         assert!(e.message.contains("not finite"), "{e}");
         let e = read_observation(&Value::UInt(1), &map, 2).unwrap_err();
         assert!(e.message.contains("must be a map"), "{e}");

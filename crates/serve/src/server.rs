@@ -219,8 +219,15 @@ impl Server {
                     let spawned = std::thread::Builder::new()
                         .name(format!("quovla-conn-{peer}"))
                         .spawn(move || {
-                            serve_connection(stream, peer, &conn_shared, &jobs);
-                            conn_shared.open.fetch_sub(1, Ordering::SeqCst);
+                            let _open = OpenConnection(&conn_shared.open);
+                            let served = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                                serve_connection(stream, peer, &conn_shared, &jobs)
+                            }));
+                            if served.is_err() {
+                                (conn_shared.log)(&format!(
+                                    "{peer}: internal error, connection dropped"
+                                ));
+                            }
                         });
                     match spawned {
                         Ok(t) => threads.push(t),
@@ -247,8 +254,21 @@ impl Server {
         if let Some(r) = reporter {
             let _ = r.join();
         }
-        let summary = shared.latency.lock().map(|l| l.summary()).unwrap_or_else(|p| p.into_inner().summary());
+        let summary = shared
+            .latency
+            .lock()
+            .map(|l| l.summary())
+            .unwrap_or_else(|p| p.into_inner().summary());
         Ok(summary)
+    }
+}
+
+/// Counts a connection as open for as long as it lives, however its thread ends.
+struct OpenConnection<'a>(&'a AtomicUsize);
+
+impl Drop for OpenConnection<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
     }
 }
 
@@ -286,9 +306,13 @@ fn infer_worker(shared: &Shared, jobs: &Receiver<Job>) {
                 }
             }
             Err(_) => {
-                (shared.log)("internal error: the model panicked; its batch was answered with an error");
+                (shared.log)(
+                    "internal error: the model panicked; its batch was answered with an error",
+                );
                 for job in batch {
-                    let _ = job.reply.send(Err("internal error: the model panicked".into()));
+                    let _ = job
+                        .reply
+                        .send(Err("internal error: the model panicked".into()));
                 }
             }
         }
@@ -315,7 +339,11 @@ fn report_periodically(shared: &Shared, every: Duration) {
 /// One log line of a latency summary.
 pub fn summary_line(s: &Summary) -> String {
     let mut line = format!("{} requests ({} errors)", s.requests, s.errors);
-    for (name, p) in [("server", &s.server_ms), ("model", &s.model_ms), ("outside the model", &s.outside_model_ms)] {
+    for (name, p) in [
+        ("server", &s.server_ms),
+        ("model", &s.model_ms),
+        ("outside the model", &s.outside_model_ms),
+    ] {
         if let Some(p) = p {
             line.push_str(&format!("; {name} {p}"));
         }
@@ -392,7 +420,13 @@ fn read_head(stream: &mut TcpStream) -> Option<Vec<u8>> {
         match stream.read(&mut buf) {
             Ok(0) => return None,
             Ok(n) => head.extend_from_slice(&buf[..n]),
-            Err(e) if matches!(e.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut | io::ErrorKind::Interrupted) => {}
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::WouldBlock
+                        | io::ErrorKind::TimedOut
+                        | io::ErrorKind::Interrupted
+                ) => {}
             Err(_) => return None,
         }
     }
@@ -407,7 +441,9 @@ fn parse_head(head: &[u8]) -> Option<(String, bool)> {
     let path = req.path?.to_string();
     let upgrade = req.headers.iter().any(|h| {
         h.name.eq_ignore_ascii_case("upgrade")
-            && String::from_utf8_lossy(h.value).to_ascii_lowercase().contains("websocket")
+            && String::from_utf8_lossy(h.value)
+                .to_ascii_lowercase()
+                .contains("websocket")
     });
     Some((path, upgrade))
 }
@@ -421,7 +457,12 @@ fn http_reply(stream: &mut TcpStream, status: &str, content_type: &str, body: &s
     let _ = stream.flush();
 }
 
-fn serve_connection(mut stream: TcpStream, peer: SocketAddr, shared: &Shared, jobs: &SyncSender<Job>) {
+fn serve_connection(
+    mut stream: TcpStream,
+    peer: SocketAddr,
+    shared: &Shared,
+    jobs: &SyncSender<Job>,
+) {
     let log = &shared.log;
     let _ = stream.set_nonblocking(false);
     let _ = stream.set_nodelay(true);
@@ -431,7 +472,12 @@ fn serve_connection(mut stream: TcpStream, peer: SocketAddr, shared: &Shared, jo
         return;
     };
     let Some((path, upgrade)) = parse_head(&head) else {
-        http_reply(&mut stream, "400 Bad Request", "text/plain", "not an HTTP request\n");
+        http_reply(
+            &mut stream,
+            "400 Bad Request",
+            "text/plain",
+            "not an HTTP request\n",
+        );
         return;
     };
     let route = path.split('?').next().unwrap_or("");
@@ -456,7 +502,11 @@ fn serve_connection(mut stream: TcpStream, peer: SocketAddr, shared: &Shared, jo
     let config = WebSocketConfig::default()
         .max_message_size(Some(shared.options.max_message_bytes))
         .max_frame_size(Some(shared.options.max_message_bytes));
-    let replay = Replay { head, at: 0, stream };
+    let replay = Replay {
+        head,
+        at: 0,
+        stream,
+    };
     let mut ws = match tungstenite::accept_with_config(replay, Some(config)) {
         Ok(ws) => ws,
         Err(e) => {
@@ -464,10 +514,14 @@ fn serve_connection(mut stream: TcpStream, peer: SocketAddr, shared: &Shared, jo
             return;
         }
     };
-    log(&format!("{peer}: connected ({} open)", shared.open.load(Ordering::SeqCst)));
+    log(&format!(
+        "{peer}: connected ({} open)",
+        shared.open.load(Ordering::SeqCst)
+    ));
     let mut requests = 0u64;
     let end = match session(&mut ws, shared, jobs, &mut requests) {
         Ok(End::ClientClosed) => "closed by the client".to_string(),
+        Ok(End::Gone) => "the client went away".to_string(),
         Ok(End::Shutdown) => {
             close(&mut ws, CloseCode::Away, "server shutting down");
             "closed: server shutting down".to_string()
@@ -478,7 +532,11 @@ fn serve_connection(mut stream: TcpStream, peer: SocketAddr, shared: &Shared, jo
             // openpi's server: the error as a text frame, then close with 1011.
             let sent = ws.send(Message::text(text.clone())).is_ok();
             if sent {
-                close(&mut ws, CloseCode::Error, "internal server error; the error was the previous frame");
+                close(
+                    &mut ws,
+                    CloseCode::Error,
+                    "internal server error; the error was the previous frame",
+                );
             }
             format!("closed after an error: {text}")
         }
@@ -487,7 +545,11 @@ fn serve_connection(mut stream: TcpStream, peer: SocketAddr, shared: &Shared, jo
 }
 
 enum End {
+    /// A close frame.
     ClientClosed,
+    /// The socket failed or was reset (a client that vanished, mid-request or not).
+    Gone,
+    /// The server is stopping.
     Shutdown,
 }
 
@@ -510,7 +572,9 @@ fn session(
     jobs: &SyncSender<Job>,
     requests: &mut u64,
 ) -> Result<End, RequestError> {
-    send_patiently(ws, Message::binary(shared.metadata.clone()), shared)?;
+    if send_patiently(ws, Message::binary(shared.metadata.clone()), shared).is_err() {
+        return Ok(End::Gone);
+    }
     let mut prev_total_ms: Option<f64> = None;
     loop {
         if shared.shutdown.load(Ordering::SeqCst) {
@@ -522,9 +586,10 @@ fn session(
             Err(tungstenite::Error::ConnectionClosed | tungstenite::Error::AlreadyClosed) => {
                 return Ok(End::ClientClosed)
             }
-            Err(tungstenite::Error::Protocol(tungstenite::error::ProtocolError::ResetWithoutClosingHandshake)) => {
-                return Ok(End::ClientClosed)
-            }
+            Err(tungstenite::Error::Protocol(
+                tungstenite::error::ProtocolError::ResetWithoutClosingHandshake,
+            ))
+            | Err(tungstenite::Error::Io(_)) => return Ok(End::Gone),
             Err(tungstenite::Error::Capacity(e)) => {
                 return Err(RequestError::Bad(format!(
                     "the message is over the server's limit of {} bytes ({e})",
@@ -545,7 +610,9 @@ fn session(
             _ => continue,
         };
         let reply = answer(&frame, shared, jobs, received, prev_total_ms)?;
-        send_patiently(ws, Message::binary(reply), shared)?;
+        if send_patiently(ws, Message::binary(reply), shared).is_err() {
+            return Ok(End::Gone);
+        }
         *requests += 1;
         prev_total_ms = Some(received.elapsed().as_secs_f64() * 1e3);
     }
@@ -562,10 +629,16 @@ fn answer(
     let bad = RequestError::Bad;
     let value = msgpack::decode(frame).map_err(|e| bad(e.to_string()))?;
     let policy = &shared.policy;
-    let request = read_observation(&value, &shared.map, policy.shape().state_dim).map_err(|e| bad(e.to_string()))?;
-    let prepared = policy.prepare(&request.observation).map_err(|e| bad(e.to_string()))?;
+    let request = read_observation(&value, &shared.map, policy.shape().state_dim)
+        .map_err(|e| bad(e.to_string()))?;
+    let prepared = policy
+        .prepare(&request.observation)
+        .map_err(|e| bad(e.to_string()))?;
     let seed = request.seed.unwrap_or_else(|| {
-        shared.options.seed.wrapping_add(shared.next_seed.fetch_add(1, Ordering::SeqCst))
+        shared
+            .options
+            .seed
+            .wrapping_add(shared.next_seed.fetch_add(1, Ordering::SeqCst))
     });
     let (reply, answered) = mpsc::channel();
     let job = Job {
@@ -574,13 +647,19 @@ fn answer(
         queued: Instant::now(),
         reply,
     };
-    jobs.send(job).map_err(|_| bad("the server is shutting down".into()))?;
+    jobs.send(job)
+        .map_err(|_| bad("the server is shutting down".into()))?;
     let sampled = answered
         .recv()
         .map_err(|_| bad("the server is shutting down".into()))?
         .map_err(bad)?;
     let (h, d) = (shared.action_horizon, policy.shape().action_dim);
-    let flat: Vec<f32> = sampled.actions.iter().take(h).flat_map(|row| row.iter().copied()).collect();
+    let flat: Vec<f32> = sampled
+        .actions
+        .iter()
+        .take(h)
+        .flat_map(|row| row.iter().copied())
+        .collect();
     let server_ms = received.elapsed().as_secs_f64() * 1e3;
     let mut server_timing = vec![("infer_ms", Value::F64(server_ms))];
     if let Some(prev) = prev_total_ms {
@@ -588,7 +667,10 @@ fn answer(
     }
     let result = Value::map([
         ("actions", encode_f32(&flat, &[h, d])),
-        ("policy_timing", Value::map([("infer_ms", Value::F64(sampled.model_ms))])),
+        (
+            "policy_timing",
+            Value::map([("infer_ms", Value::F64(sampled.model_ms))]),
+        ),
         ("server_timing", Value::map(server_timing)),
     ]);
     let mut out = Vec::with_capacity(flat.len() * 4 + 256);
@@ -602,7 +684,11 @@ fn answer(
 }
 
 /// Sends one message; a write that times out is retried until [`WRITE_TIMEOUT`] has passed.
-fn send_patiently(ws: &mut WebSocket<Replay>, message: Message, shared: &Shared) -> Result<(), RequestError> {
+fn send_patiently(
+    ws: &mut WebSocket<Replay>,
+    message: Message,
+    shared: &Shared,
+) -> Result<(), RequestError> {
     let deadline = Instant::now() + WRITE_TIMEOUT;
     let mut result = ws.send(message);
     while let Err(e) = &result {
@@ -639,7 +725,13 @@ fn close(ws: &mut WebSocket<Replay>, code: CloseCode, reason: &str) {
         match stream.read(&mut buf) {
             Ok(0) => return,
             Ok(_) => {}
-            Err(e) if matches!(e.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut | io::ErrorKind::Interrupted) => {}
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::WouldBlock
+                        | io::ErrorKind::TimedOut
+                        | io::ErrorKind::Interrupted
+                ) => {}
             Err(_) => return,
         }
     }

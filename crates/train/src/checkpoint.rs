@@ -8,6 +8,8 @@
 //!   train.toml               the resolved train config (every default written out)
 //!   norm_stats.json          the chunk dataset's norm stats, byte for byte
 //!   state.json               format, format_version, step, loader position, RNG states
+//!   policy.json              the data shape (cameras, horizon, dims, image side): with it the
+//!                            folder samples and serves without the training dataset
 //! ```
 //!
 //! A checkpoint is written into `.step-000123.tmp-<pid>` beside its final place, every file
@@ -28,7 +30,7 @@ use serde::{Deserialize, Serialize};
 use crate::adamw::{AdamW, AdamWOptions};
 use crate::config::TrainConfig;
 use crate::error::{Error, Result};
-use crate::loader::LoaderState;
+use crate::loader::{DataShape, LoaderState};
 
 /// The folder under the run's `output` that holds the checkpoints.
 pub const CHECKPOINTS_DIR: &str = "checkpoints";
@@ -48,6 +50,8 @@ pub const CONFIG_FILE: &str = "train.toml";
 pub const NORM_STATS_FILE: &str = "norm_stats.json";
 /// Step, loader position and RNGs.
 pub const STATE_FILE: &str = "state.json";
+/// The data shape a policy needs (not in checkpoints written before it existed).
+pub const POLICY_FILE: &str = "policy.json";
 /// Every file a checkpoint folder must hold.
 pub const FILES: [&str; 6] = [
     MODEL_FILE,
@@ -136,13 +140,15 @@ fn sync_dir(path: &Path) {
 
 /// Writes the checkpoint of `state.step` under `<output>/checkpoints/` and returns its
 /// folder. `model` are the named tensors to save (names unique); `norm_stats` is the file to
-/// copy (see [`dataset_norm_stats`]). The optimizer's step must equal `state.step`.
+/// copy (see [`dataset_norm_stats`]); `shape` the data shape the model was built for. The
+/// optimizer's step must equal `state.step`.
 pub fn save(
     output: &Path,
     model: &[(String, Tensor)],
     optimizer: &AdamW,
     config: &TrainConfig,
     norm_stats: &Path,
+    shape: &DataShape,
     state: &CheckpointState,
 ) -> Result<PathBuf> {
     if optimizer.step_count() != state.step {
@@ -181,6 +187,7 @@ pub fn save(
         let stats = std::fs::read(norm_stats).map_err(|e| Error::io(norm_stats, e))?;
         write_synced(&tmp.join(NORM_STATS_FILE), &stats)?;
         write_synced(&tmp.join(STATE_FILE), &json_bytes(state)?)?;
+        write_synced(&tmp.join(POLICY_FILE), &json_bytes(shape)?)?;
         sync_dir(&tmp);
         Ok(())
     })();
@@ -266,6 +273,8 @@ pub struct Checkpoint {
     pub config: TrainConfig,
     /// `norm_stats.json`, as bytes.
     pub norm_stats: Vec<u8>,
+    /// `policy.json`, when the checkpoint has one.
+    pub shape: Option<DataShape>,
 }
 
 impl Checkpoint {
@@ -325,11 +334,18 @@ impl Checkpoint {
         }
         check_safetensors(&dir.join(MODEL_FILE))?;
         check_safetensors(&dir.join(OPTIMIZER_FILE))?;
+        let policy_path = dir.join(POLICY_FILE);
+        let shape = if policy_path.is_file() {
+            Some(read_json(&policy_path)?)
+        } else {
+            None
+        };
         Ok(Checkpoint {
             dir: dir.to_path_buf(),
             state,
             config,
             norm_stats,
+            shape,
         })
     }
 
@@ -499,7 +515,15 @@ mod tests {
             },
             rngs,
         );
-        save(&r.out, &model, &r.opt, &r.config, &r.norm, &state).unwrap()
+        let shape = DataShape {
+            horizon: 4,
+            max_dim: 8,
+            state_dim: 2,
+            action_dim: 3,
+            cameras: vec!["observation.images.main".into()],
+            image_size: 32,
+        };
+        save(&r.out, &model, &r.opt, &r.config, &r.norm, &shape, &state).unwrap()
     }
 
     #[test]

@@ -127,7 +127,8 @@ pub fn resolve_cameras(requested: Option<&[String]>, info: &ChunkInfo) -> Result
 }
 
 /// Shapes of the batches a loader yields.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DataShape {
     /// Actions per sample (H).
     pub horizon: usize,
@@ -981,7 +982,8 @@ pub fn preprocess_image(bytes: &[u8], side: u32) -> std::result::Result<Vec<f32>
 
 /// As [`preprocess_image`] for pixels already decoded (a policy server's arrays).
 pub fn preprocess_rgb(rgb: &image::RgbImage, side: u32) -> std::result::Result<Vec<f32>, String> {
-    let rgb = quovla_episodes::image::resize_with_pad(rgb, side, side).map_err(|e| e.to_string())?;
+    let rgb =
+        quovla_episodes::image::resize_with_pad(rgb, side, side).map_err(|e| e.to_string())?;
     Ok(chw_signed_from_rgb(&rgb))
 }
 

@@ -232,9 +232,7 @@ impl Policy {
         let actions = self
             .model
             .sample_actions(&prefix, &noise, self.config.sample_steps)?;
-        let rows = actions
-            .to_vec3::<f32>()
-            .ctx(|| "reading actions".into())?;
+        let rows = actions.to_vec3::<f32>().ctx(|| "reading actions".into())?;
         rows.iter()
             .map(|chunk| {
                 chunk
@@ -301,26 +299,51 @@ impl Policy {
     }
 }
 
-/// The data shape a checkpoint was trained on: from its dataset when that is still there,
-/// else from the norm stats and the preset (horizon 50, 32 dims).
+/// The data shape a checkpoint was trained on: its `policy.json`, or (a checkpoint written
+/// before that file existed) its dataset's, when that is still there. Either must agree with
+/// the norm stats' dims.
 fn checkpoint_shape(
     ck: &Checkpoint,
     config: &TrainConfig,
     state_dim: usize,
     action_dim: usize,
 ) -> Result<DataShape> {
-    if let Ok(ds) = ChunkDataset::open(&config.dataset) {
-        let opts = crate::loader::LoaderOptions::from_config(config, ds.info())?;
-        let v = crate::loader::ValidationLoader::new(&ds, &opts, Some(0), &Device::Cpu)?;
-        return Ok(v.shape().clone());
+    let shape = match &ck.shape {
+        Some(shape) => shape.clone(),
+        None => match ChunkDataset::open(&config.dataset) {
+            Ok(ds) => {
+                let opts = crate::loader::LoaderOptions::from_config(config, ds.info())?;
+                let v = crate::loader::ValidationLoader::new(&ds, &opts, Some(0), &Device::Cpu)?;
+                v.shape().clone()
+            }
+            Err(_) => {
+                return Err(Error::format(
+                    &ck.dir,
+                    format!(
+                        "no {} and the training dataset {} is gone; its shape (cameras, horizon; state {state_dim} / action {action_dim} dims) is needed",
+                        crate::checkpoint::POLICY_FILE,
+                        config.dataset.display()
+                    ),
+                ))
+            }
+        },
+    };
+    if (shape.state_dim, shape.action_dim) != (state_dim, action_dim)
+        || shape.state_dim > shape.max_dim
+        || shape.action_dim > shape.max_dim
+    {
+        return Err(Error::format(
+            &ck.dir,
+            format!(
+                "{}: state {} / action {} dims (of {}), norm_stats.json has {state_dim} / {action_dim}",
+                crate::checkpoint::POLICY_FILE,
+                shape.state_dim,
+                shape.action_dim,
+                shape.max_dim
+            ),
+        ));
     }
-    Err(Error::format(
-        &ck.dir,
-        format!(
-            "the training dataset {} is gone; its shape (cameras, horizon; state {state_dim} / action {action_dim} dims) is needed",
-            config.dataset.display()
-        ),
-    ))
+    Ok(shape)
 }
 
 /// One row of a chunk dataset, for `quovla sample`.

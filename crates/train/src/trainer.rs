@@ -391,6 +391,7 @@ pub fn train(
                 &optimizer,
                 config,
                 &norm_stats_path,
+                &shape,
                 &state,
             )?;
             checkpoint::prune(&config.output, config.checkpoint.keep.max(1))?;
