@@ -18,7 +18,7 @@ pub struct Sample {
 }
 
 /// The window and totals.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct Latency {
     recent: VecDeque<Sample>,
     requests: u64,
@@ -54,6 +54,17 @@ pub struct Summary {
     /// Server time outside the model and the queue: decoding, image resizing, normalizing,
     /// tokenizing, encoding the reply.
     pub outside_model_ms: Option<Percentiles>,
+}
+
+impl Default for Latency {
+    /// The whole window allocated up front, so the server's memory does not grow with it.
+    fn default() -> Latency {
+        Latency {
+            recent: VecDeque::with_capacity(WINDOW),
+            requests: 0,
+            errors: 0,
+        }
+    }
 }
 
 impl Latency {
