@@ -420,13 +420,7 @@ fn read_head(stream: &mut TcpStream) -> Option<Vec<u8>> {
         match stream.read(&mut buf) {
             Ok(0) => return None,
             Ok(n) => head.extend_from_slice(&buf[..n]),
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    io::ErrorKind::WouldBlock
-                        | io::ErrorKind::TimedOut
-                        | io::ErrorKind::Interrupted
-                ) => {}
+            Err(e) if is_retryable(&e) => {}
             Err(_) => return None,
         }
     }
@@ -562,8 +556,16 @@ enum RequestError {
     Socket(#[from] tungstenite::Error),
 }
 
+/// A read or write that timed out (the socket timeouts) or was interrupted: try again.
+fn is_retryable(e: &io::Error) -> bool {
+    matches!(
+        e.kind(),
+        io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut | io::ErrorKind::Interrupted
+    )
+}
+
 fn is_timeout(e: &tungstenite::Error) -> bool {
-    matches!(e, tungstenite::Error::Io(io) if matches!(io.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut))
+    matches!(e, tungstenite::Error::Io(io) if is_retryable(io))
 }
 
 fn session(
@@ -725,13 +727,7 @@ fn close(ws: &mut WebSocket<Replay>, code: CloseCode, reason: &str) {
         match stream.read(&mut buf) {
             Ok(0) => return,
             Ok(_) => {}
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    io::ErrorKind::WouldBlock
-                        | io::ErrorKind::TimedOut
-                        | io::ErrorKind::Interrupted
-                ) => {}
+            Err(e) if is_retryable(&e) => {}
             Err(_) => return,
         }
     }
