@@ -63,6 +63,9 @@ pub enum DecodeError {
     /// More nesting than [`MAX_DEPTH`].
     #[error("msgpack: nested deeper than {MAX_DEPTH} levels")]
     TooDeep,
+    /// More values than [`MAX_VALUES`].
+    #[error("msgpack: more than {MAX_VALUES} values (numpy arrays travel as bytes, not as lists)")]
+    TooMany,
     /// Bytes after the one value.
     #[error("msgpack: {extra} bytes after the value")]
     Trailing {
@@ -73,10 +76,18 @@ pub enum DecodeError {
 
 /// Arrays and maps nested deeper than this are refused (an observation is 3 levels deep).
 pub const MAX_DEPTH: usize = 32;
+/// Values in one frame at most: each decoded value takes about 32 bytes however few bytes
+/// it had on the wire, so this caps a frame's decoded size at a few MiB (an observation
+/// has a few dozen values; its arrays are single bin values).
+pub const MAX_VALUES: usize = 100_000;
 
 /// Decodes exactly one value filling `bytes`.
 pub fn decode(bytes: &[u8]) -> Result<Value, DecodeError> {
-    let mut reader = Reader { bytes, at: 0 };
+    let mut reader = Reader {
+        bytes,
+        at: 0,
+        values: 0,
+    };
     let value = reader.value(0)?;
     match bytes.len() - reader.at {
         0 => Ok(value),
@@ -87,6 +98,7 @@ pub fn decode(bytes: &[u8]) -> Result<Value, DecodeError> {
 struct Reader<'a> {
     bytes: &'a [u8],
     at: usize,
+    values: usize,
 }
 
 impl<'a> Reader<'a> {
@@ -129,6 +141,10 @@ impl<'a> Reader<'a> {
     fn value(&mut self, depth: usize) -> Result<Value, DecodeError> {
         if depth > MAX_DEPTH {
             return Err(DecodeError::TooDeep);
+        }
+        self.values += 1;
+        if self.values > MAX_VALUES {
+            return Err(DecodeError::TooMany);
         }
         let at = self.at;
         let marker = self.take(1)?[0];
@@ -470,6 +486,17 @@ mod tests {
         }
         out.push(0);
         assert_eq!(decode(&out), Err(DecodeError::Trailing { extra: 1 }));
+    }
+
+    #[test]
+    fn a_frame_of_many_tiny_values_is_refused() {
+        // array 32 of 64 M nils: 64 MiB on the wire, 2 GiB decoded, without the cap.
+        let mut frame = vec![0xdd, 0x04, 0x00, 0x00, 0x00];
+        frame.extend(std::iter::repeat_n(0xc0u8, 1 << 26));
+        assert_eq!(decode(&frame), Err(DecodeError::TooMany));
+        let mut fits = vec![0xdd, 0x00, 0x00, 0x03, 0xe8];
+        fits.extend(std::iter::repeat_n(0xc0u8, 1000));
+        assert!(decode(&fits).is_ok());
     }
 
     #[test]

@@ -256,10 +256,15 @@ fn bin_keyed(entries: Vec<(&str, Value)>) -> Value {
     )
 }
 
+/// The value inside a numpy scalar map (`__npgeneric__`): `None` when `value` is no such map.
+pub fn generic_data(value: &Value) -> Option<&Value> {
+    value.get("__npgeneric__")?;
+    value.get("data")
+}
+
 /// A numpy scalar (`__npgeneric__`), as `f64`: `None` when `value` is no such map.
 pub fn generic_scalar(value: &Value) -> Option<f64> {
-    value.get("__npgeneric__")?;
-    match value.get("data")? {
+    match generic_data(value)? {
         Value::UInt(v) => Some(*v as f64),
         Value::Int(v) => Some(*v as f64),
         Value::F32(v) => Some(f64::from(*v)),

@@ -15,7 +15,7 @@ use quovla_train::policy::{CameraImage, Observation};
 use serde::Deserialize;
 
 use crate::msgpack::Value;
-use crate::numpy::{generic_scalar, Dtype, NdArray};
+use crate::numpy::{generic_data, generic_scalar, Dtype, NdArray};
 
 /// Longest image side accepted, in pixels.
 pub const MAX_IMAGE_SIDE: usize = 8192;
@@ -261,7 +261,7 @@ pub fn read_observation(root: &Value, map: &ObsMap, state_dim: usize) -> Result<
                 format!("missing: expected the state ({state_dim} values in all)"),
             )
         })?;
-        read_numbers(v, key, &mut state)?;
+        read_numbers(v, key, &mut state, state_dim)?;
     }
     if state.len() != state_dim {
         return Err(obs_error(
@@ -286,13 +286,17 @@ pub fn read_observation(root: &Value, map: &ObsMap, state_dim: usize) -> Result<
     let seed = match lookup(root, &map.seed) {
         None => None,
         Some(v) => {
-            let n = v
-                .as_i64()
-                .map(|n| n as f64)
-                .or_else(|| generic_scalar(v))
-                .filter(|n| n.fract() == 0.0 && (0.0..=u64::MAX as f64).contains(n))
-                .ok_or_else(|| obs_error(&map.seed, "expected a non-negative integer seed"))?;
-            Some(n as u64)
+            let seed = match generic_data(v).unwrap_or(v) {
+                Value::UInt(n) => Some(*n),
+                Value::Int(n) => u64::try_from(*n).ok(),
+                _ => None,
+            };
+            Some(seed.ok_or_else(|| {
+                obs_error(
+                    &map.seed,
+                    "expected a non-negative integer seed (at most 2^64 - 1)",
+                )
+            })?)
         }
     };
     Ok(Request {
@@ -305,9 +309,21 @@ pub fn read_observation(root: &Value, map: &ObsMap, state_dim: usize) -> Result<
     })
 }
 
-/// Appends a numeric array, numeric list or scalar to `out`; every value must be finite.
-fn read_numbers(v: &Value, key: &str, out: &mut Vec<f32>) -> Result<(), ObsError> {
+/// Appends a numeric array, numeric list or scalar to `out`; every value must be finite, and
+/// `out` may not grow past `limit` (checked before an array is converted).
+fn read_numbers(v: &Value, key: &str, out: &mut Vec<f32>, limit: usize) -> Result<(), ObsError> {
     let start = out.len();
+    let too_many = |n: usize| {
+        obs_error(
+            key,
+            format!("{n} or more state values, the policy takes {limit}"),
+        )
+    };
+    if let Value::Array(items) = v {
+        if start + items.len() > limit {
+            return Err(too_many(start + items.len()));
+        }
+    }
     match v {
         Value::Array(items) => {
             for (i, item) in items.iter().enumerate() {
@@ -322,6 +338,9 @@ fn read_numbers(v: &Value, key: &str, out: &mut Vec<f32>) -> Result<(), ObsError
                 out.push(x as f32);
             } else {
                 let a = NdArray::from_value(v).map_err(|e| obs_error(key, e.to_string()))?;
+                if start + a.len() > limit {
+                    return Err(too_many(start + a.len()));
+                }
                 if a.dtype == Dtype::Bool {
                     return Err(obs_error(key, "expected numbers, got a bool array"));
                 }
@@ -349,7 +368,8 @@ fn number(v: &Value) -> Option<f64> {
 }
 
 /// An HWC or CHW image array as 8-bit RGB: uint8 as is; floats in `[0, 1]` scaled by 255,
-/// or, when any value is negative, read as `[-1, 1]`; both rounded to the nearest level, so
+/// or, when any value is below -0.05, read as `[-1, 1]` (values up to 0.05 past either
+/// end are clamped); both rounded to the nearest level, so
 /// `p / 255` gives back `p` (openpi_client's `convert_to_uint8` truncates, which turns some
 /// float32 `255 · (p / 255)` into `p − 1`).
 pub fn read_image(v: &Value, key: &str) -> Result<RgbImage, ObsError> {
@@ -397,8 +417,9 @@ pub fn read_image(v: &Value, key: &str) -> Result<RgbImage, ObsError> {
 }
 
 fn float_pixels(values: &[f64], key: &str) -> Result<Vec<u8>, ObsError> {
-    // A value just past the range by rounding is still the range's end.
-    const SLACK: f64 = 1e-3;
+    // A value just past the range (rounding, a resampler's overshoot) is still the range's
+    // end; only a clearly negative value means [-1, 1].
+    const SLACK: f64 = 0.05;
     let mut lo = f64::INFINITY;
     let mut hi = f64::NEG_INFINITY;
     for (i, &x) in values.iter().enumerate() {
@@ -411,7 +432,7 @@ fn float_pixels(values: &[f64], key: &str) -> Result<Vec<u8>, ObsError> {
         lo = lo.min(x);
         hi = hi.max(x);
     }
-    let signed = lo < 0.0;
+    let signed = lo < -SLACK;
     if hi > 1.0 + SLACK || lo < -1.0 - SLACK {
         return Err(obs_error(
             key,
@@ -586,6 +607,11 @@ mod tests {
         assert!(e.message.contains("HxWx3"), "{e}");
         let e = read_image(&encode_f32(&[0.0, 2.0, 0.5], &[1, 1, 3]), "k").unwrap_err();
         assert!(e.message.contains("[0, 1] or [-1, 1]"), "{e}");
+        // A resampler's small undershoot keeps a [0, 1] image in [0, 1].
+        let overshoot = read_image(&encode_f32(&[-0.0004, 0.5, 1.02], &[1, 1, 3]), "k").unwrap();
+        assert_eq!(overshoot.as_raw(), &[0, 128, 255]);
+        let e = read_image(&encode_f32(&[0.0, 1.2, 0.5], &[1, 1, 3]), "k").unwrap_err();
+        assert!(e.message.contains("[0, 1] or [-1, 1]"), "{e}");
         let e = read_image(&encode_f32(&[0.0, f32::NAN, 0.5], &[1, 1, 3]), "k").unwrap_err();
         assert!(e.message.contains("not finite"), "{e}");
         let e = read_image(&Value::Str("x".into()), "k").unwrap_err();
@@ -615,9 +641,42 @@ mod tests {
             "{e}"
         );
         let nan = Value::map([("observation/state", encode_f32(&[f32::NAN], &[1]))]);
-        let e =
-            read_numbers(nan.get("observation/state").unwrap(), "s", &mut Vec::new()).unwrap_err();
+        let e = read_numbers(
+            nan.get("observation/state").unwrap(),
+            "s",
+            &mut Vec::new(),
+            1,
+        )
+        .unwrap_err();
         assert!(e.message.contains("not finite"), "{e}");
+        let big = Value::map([("observation/state", encode_f32(&vec![0.0; 1000], &[1000]))]);
+        let e = read_numbers(
+            big.get("observation/state").unwrap(),
+            "s",
+            &mut Vec::new(),
+            7,
+        )
+        .unwrap_err();
+        assert!(
+            e.message
+                .contains("1000 or more state values, the policy takes 7"),
+            "{e}"
+        );
+        let seeded = |seed: Value| Value::map([("seed", seed)]);
+        let obs_seed = |v: Value| {
+            let mut o = obs.clone();
+            if let (Value::Map(entries), Value::Map(extra)) = (&mut o, seeded(v)) {
+                entries.retain(|(k, _)| k.as_str() != Some("seed"));
+                entries.extend(extra);
+            }
+            read_observation(&o, &map, 2).map(|r| r.seed)
+        };
+        assert_eq!(obs_seed(Value::UInt(u64::MAX)), Ok(Some(u64::MAX)));
+        assert_eq!(
+            obs_seed(Value::UInt((1 << 53) + 1)),
+            Ok(Some((1 << 53) + 1))
+        );
+        assert!(obs_seed(Value::Int(-1)).is_err() && obs_seed(Value::F64(1.5)).is_err());
         let e = read_observation(&Value::UInt(1), &map, 2).unwrap_err();
         assert!(e.message.contains("must be a map"), "{e}");
     }
