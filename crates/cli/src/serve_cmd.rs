@@ -1,6 +1,7 @@
 //! `quovla serve`: a checkpoint behind openpi's WebSocket policy protocol until SIGINT or
 //! SIGTERM (docs/serve.md).
 
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -111,7 +112,6 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<ExitCode> {
     log(&banner);
     // The one line on stdout: scripts wait for it (and read the port when --port 0).
     println!("listening on ws://{addr}");
-    use std::io::Write;
     std::io::stdout().flush()?;
     let summary = server.run()?;
     log(&format!(
