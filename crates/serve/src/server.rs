@@ -254,12 +254,7 @@ impl Server {
         if let Some(r) = reporter {
             let _ = r.join();
         }
-        let summary = shared
-            .latency
-            .lock()
-            .map(|l| l.summary())
-            .unwrap_or_else(|p| p.into_inner().summary());
-        Ok(summary)
+        Ok(shared.summary())
     }
 }
 
@@ -352,18 +347,20 @@ pub fn summary_line(s: &Summary) -> String {
 }
 
 impl Shared {
+    /// The latency record; a thread that panicked holding it left it consistent (every
+    /// update is one push or one increment).
+    fn latency(&self) -> std::sync::MutexGuard<'_, Latency> {
+        self.latency
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
     fn summary(&self) -> Summary {
-        match self.latency.lock() {
-            Ok(l) => l.summary(),
-            Err(poisoned) => poisoned.into_inner().summary(),
-        }
+        self.latency().summary()
     }
 
     fn record(&self, sample: Option<Sample>) {
-        let mut l = match self.latency.lock() {
-            Ok(l) => l,
-            Err(poisoned) => poisoned.into_inner(),
-        };
+        let mut l = self.latency();
         match sample {
             Some(s) => l.record(s),
             None => l.record_error(),

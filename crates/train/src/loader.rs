@@ -982,22 +982,7 @@ pub fn preprocess_image(bytes: &[u8], side: u32) -> std::result::Result<Vec<f32>
 
 /// As [`preprocess_image`] for pixels already decoded (a policy server's arrays).
 pub fn preprocess_rgb(rgb: &image::RgbImage, side: u32) -> std::result::Result<Vec<f32>, String> {
-    let rgb =
-        quovla_episodes::image::resize_with_pad(rgb, side, side).map_err(|e| e.to_string())?;
-    Ok(chw_signed_from_rgb(&rgb))
-}
-
-/// CHW `[-1, 1]` straight from 8-bit pixels: the same values as scaling to `[0, 1]` and then
-/// [`to_chw_signed`], without the intermediate image.
-fn chw_signed_from_rgb(rgb: &image::RgbImage) -> Vec<f32> {
-    let n = (rgb.width() * rgb.height()) as usize;
-    let mut out = vec![0f32; 3 * n];
-    for (i, p) in rgb.as_raw().chunks_exact(3).enumerate() {
-        for c in 0..3 {
-            out[c * n + i] = (f32::from(p[c]) / 255.0) * 2.0 - 1.0;
-        }
-    }
-    out
+    process_rgb(rgb, side, None)
 }
 
 /// Decode, resize with padding, augment, scale: CHW values in `[-1, 1]`.
@@ -1006,13 +991,23 @@ fn process_image(
     side: u32,
     augment: Option<(&AugmentConfig, bool, Rng)>,
 ) -> std::result::Result<Vec<f32>, String> {
-    use quovla_episodes::image::{decode_rgb, resize_with_pad, ImageInput};
+    use quovla_episodes::image::{decode_rgb, ImageInput};
     let rgb = decode_rgb(&ImageInput::Compressed {
         format: "",
         data: bytes,
     })
     .map_err(|e| e.to_string())?;
-    let rgb = resize_with_pad(&rgb, side, side).map_err(|e| e.to_string())?;
+    process_rgb(&rgb, side, augment)
+}
+
+/// Resize with padding, augment, scale: CHW values in `[-1, 1]`.
+fn process_rgb(
+    rgb: &image::RgbImage,
+    side: u32,
+    augment: Option<(&AugmentConfig, bool, Rng)>,
+) -> std::result::Result<Vec<f32>, String> {
+    let rgb =
+        quovla_episodes::image::resize_with_pad(rgb, side, side).map_err(|e| e.to_string())?;
     let mut img = Image {
         w: side as usize,
         h: side as usize,

@@ -124,9 +124,7 @@ impl Policy {
     /// The un-normalized action chunk `[horizon][action_dim]` for one observation; `seed`
     /// picks the initial noise.
     pub fn sample(&self, obs: &Observation, seed: u64) -> Result<Vec<Vec<f32>>> {
-        let prepared = self.prepare(obs)?;
-        let mut chunks = self.sample_batch(&[(&prepared, seed)])?;
-        Ok(chunks.remove(0))
+        self.sample_one(&self.prepare(obs)?, seed)
     }
 
     /// As [`Policy::sample`] with the state already normalized and padded (a chunk-dataset
@@ -138,8 +136,12 @@ impl Policy {
         prompt: &str,
         seed: u64,
     ) -> Result<Vec<Vec<f32>>> {
-        let prepared = self.prepare_normalized(images, state, prompt)?;
-        let mut chunks = self.sample_batch(&[(&prepared, seed)])?;
+        self.sample_one(&self.prepare_normalized(images, state, prompt)?, seed)
+    }
+
+    /// [`Policy::sample_batch`] of one.
+    fn sample_one(&self, prepared: &Prepared, seed: u64) -> Result<Vec<Vec<f32>>> {
+        let mut chunks = self.sample_batch(&[(prepared, seed)])?;
         Ok(chunks.remove(0))
     }
 
@@ -308,13 +310,13 @@ fn checkpoint_shape(
     state_dim: usize,
     action_dim: usize,
 ) -> Result<DataShape> {
-    let shape = match &ck.shape {
-        Some(shape) => shape.clone(),
+    let (shape, source) = match &ck.shape {
+        Some(shape) => (shape.clone(), crate::checkpoint::POLICY_FILE.to_string()),
         None => match ChunkDataset::open(&config.dataset) {
             Ok(ds) => {
                 let opts = crate::loader::LoaderOptions::from_config(config, ds.info())?;
                 let v = crate::loader::ValidationLoader::new(&ds, &opts, Some(0), &Device::Cpu)?;
-                v.shape().clone()
+                (v.shape().clone(), config.dataset.display().to_string())
             }
             Err(_) => {
                 return Err(Error::format(
@@ -335,8 +337,7 @@ fn checkpoint_shape(
         return Err(Error::format(
             &ck.dir,
             format!(
-                "{}: state {} / action {} dims (of {}), norm_stats.json has {state_dim} / {action_dim}",
-                crate::checkpoint::POLICY_FILE,
+                "{source}: state {} / action {} dims (of {}), norm_stats.json has {state_dim} / {action_dim}",
                 shape.state_dim,
                 shape.action_dim,
                 shape.max_dim
