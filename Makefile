@@ -6,10 +6,12 @@ OPENPI_VENV ?= .venv-openpi
 # Requests of the serve soak in `make test` (the debug binary answers ≈ 7 a second);
 # `SERVE_SOAK=10000 make peer-test` is the full run.
 SERVE_SOAK ?= 2000
+# The MetaWorld closed loop's venv (sim/requirements.txt); `make sim` (sim/README.md).
+SIM_VENV ?= .venv-sim
 PYTHON := $(VENV)/bin/python
 FIXTURES := fixtures
 
-.PHONY: all build test rust-test peer-test lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench
+.PHONY: all build test rust-test peer-test lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench sim sim-quick sim-venv
 OUT ?= out
 QUOVLA := $${CARGO_TARGET_DIR:-target}/release/quovla
 
@@ -91,3 +93,19 @@ fmt:
 
 bench: venv
 	bash bench/run.sh
+
+# The closed loop in MetaWorld (sim/README.md): record → convert → train → serve → success rate.
+# About 80 minutes on 2 cores; `make sim-quick` (SIM_QUICK=1) is the few-minute variant.
+sim: build sim-venv
+	SIM_PYTHON=$(SIM_VENV)/bin/python bash sim/run.sh
+
+sim-quick: build sim-venv
+	SIM_QUICK=1 SIM_PYTHON=$(SIM_VENV)/bin/python bash sim/run.sh
+
+sim-venv: $(SIM_VENV)/.installed
+
+$(SIM_VENV)/.installed: sim/requirements.txt
+	bash sim/install_gl.sh
+	python3 -m venv $(SIM_VENV)
+	$(SIM_VENV)/bin/pip install --quiet --disable-pip-version-check -r sim/requirements.txt
+	touch $@

@@ -1,0 +1,136 @@
+"""Records MetaWorld's scripted experts as one ROS 2 MCAP log per successful episode.
+
+    python -m quovla_sim.record --out DIR --episodes 100 [--tasks reach-v3,push-v3] [--workers 2]
+
+Seeds count up from --seed-start per task; an expert episode that does not succeed within the
+task's step limit is dropped and counted. `DIR/record.json` lists every seed tried, kept or
+dropped, so the evaluator can refuse to test on a seed the policy was trained on. Logs already
+present are kept (a killed run resumes where it stopped).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+
+CLOCK_BASE_NS = 1_766_000_000 * 1_000_000_000  # a wall-clock-like start, 2025-12
+
+
+def log_name(task: str, seed: int) -> str:
+    return f"{task}/seed_{seed:06d}.mcap"
+
+
+def record_one(out: Path, task: str, seed: int, cell=None) -> dict:
+    """Runs the expert on one seed; writes the log only if it succeeded."""
+    from .ros2_log import EpisodeLog
+    from .scene import Cell
+
+    path = out / log_name(task, seed)
+    if path.exists():
+        return {"task": task, "seed": seed, "kept": True, "frames": None, "resumed": True}
+    own = cell is None
+    cell = cell or Cell(task)
+    cell.reset(seed)
+    frames = []
+    success = False
+    while not cell.out_of_time():
+        images = cell.images()
+        state = cell.state()
+        action = cell.expert_action()
+        frames.append((images, state, action))
+        if cell.act(action):
+            success = True
+            break
+    result = {"task": task, "seed": seed, "kept": success, "frames": len(frames), "env_steps": cell.env_steps}
+    if success:
+        start = CLOCK_BASE_NS + seed * 1_000_000_000_000
+        dt = int(round(cell.control_dt * 1e9))
+        log = EpisodeLog(path, {"task": task, "seed": seed, "prompt": cell.prompt, "control_dt_s": cell.control_dt})
+        try:
+            log.task(cell.prompt, start)
+            for i, (images, state, action) in enumerate(frames):
+                log.frame(start + i * dt, images, state, action)
+            log.commit()
+        except BaseException:
+            log.discard()
+            raise
+    if own:
+        cell.close()
+    return result
+
+
+def _worker(args: tuple[str, str, list[int], int]) -> list[dict]:
+    out, task, seeds, want = args
+    from .scene import Cell
+
+    cell = Cell(task)
+    results = []
+    kept = 0
+    for seed in seeds:
+        if kept >= want:
+            break
+        r = record_one(Path(out), task, seed, cell)
+        kept += r["kept"]
+        results.append(r)
+    cell.close()
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .scene import TASKS
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--episodes", type=int, default=100, help="successful episodes per task")
+    p.add_argument("--tasks", default=",".join(TASKS))
+    p.add_argument("--seed-start", type=int, default=0)
+    p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1))
+    a = p.parse_args(argv)
+    tasks = [t for t in a.tasks.split(",") if t]
+    for t in tasks:
+        if t not in TASKS:
+            p.error(f"unknown task {t!r}; known: {', '.join(TASKS)}")
+    a.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    # Each job gets its own slice of seeds; a job whose expert fails moves on to its spare seeds.
+    jobs = []
+    per_task_jobs = max(1, a.workers // len(tasks)) if a.workers >= len(tasks) else 1
+    for t in tasks:
+        share = [a.episodes // per_task_jobs + (i < a.episodes % per_task_jobs) for i in range(per_task_jobs)]
+        start = a.seed_start
+        for want in share:
+            span = want * 2 + 10
+            jobs.append((str(a.out), t, list(range(start, start + span)), want))
+            start += span
+    with mp.get_context("spawn").Pool(min(a.workers, len(jobs))) as pool:
+        results = [r for rs in pool.imap_unordered(_worker, jobs) for r in rs]
+    summary = {"tasks": {}, "seconds": round(time.time() - t0, 1), "episodes_requested": a.episodes}
+    for t in tasks:
+        rs = sorted((r for r in results if r["task"] == t), key=lambda r: r["seed"])
+        kept = [r["seed"] for r in rs if r["kept"]]
+        dropped = [r["seed"] for r in rs if not r["kept"]]
+        summary["tasks"][t] = {
+            "kept": len(kept),
+            "dropped": len(dropped),
+            "kept_seeds": kept,
+            "dropped_seeds": dropped,
+            "frames": sum(r["frames"] or 0 for r in rs if r["kept"]),
+        }
+        if len(kept) < a.episodes:
+            print(f"{t}: only {len(kept)} of {a.episodes} expert episodes succeeded", file=sys.stderr)
+    tmp = a.out / "record.json.part"
+    tmp.write_text(json.dumps(summary, indent=1) + "\n")
+    os.replace(tmp, a.out / "record.json")
+    for t, s in summary["tasks"].items():
+        print(f"{t}: kept {s['kept']}, dropped {s['dropped']}, {s['frames']} frames")
+    print(f"recorded in {summary['seconds']} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,163 @@
+"""The closed loop's pictures and summary from a run folder (sim/run.sh's $SIM_OUT):
+
+    python -m sim.quovla_sim.report --out out/sim
+
+writes report.json (every number), report.md (the tables README quotes), success.png (success
+per task for the expert, QuoVLA, the no-quotient baseline and the blind control),
+success_vs_step.png (QuoVLA's held-out success against training step) and training.png (the
+two runs' training and validation losses).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+VARIANTS = [
+    ("expert", "scripted expert"),
+    ("quovla", "QuoVLA"),
+    ("no-quant", "no quotient (π0.5-style)"),
+    ("blind", "QuoVLA, blind (grey images)"),
+]
+
+
+def load(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def metrics(run: Path) -> tuple[list[dict], list[dict]]:
+    train, val = [], []
+    path = run / "metrics.jsonl"
+    if path.exists():
+        for line in path.read_text().splitlines():
+            r = json.loads(line)
+            (val if "validation" in r else train).append(r.get("validation", r))
+    return train, val
+
+
+def write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, required=True)
+    a = p.parse_args(argv)
+    ev = a.out / "eval"
+    results = {k: load(ev / f"{k}.json") for k, _ in VARIANTS}
+    tasks = next((list(r["tasks"]) for r in results.values() if r), [])
+    curve = []
+    for f in sorted(ev.glob("curve-step-*.json")):
+        r = load(f)
+        curve.append((int(re.search(r"step-(\d+)", f.name).group(1)), r))
+    if results["quovla"] and results["quovla"].get("checkpoint_step") is not None:
+        curve.append((int(results["quovla"]["checkpoint_step"]), results["quovla"]))
+    curve.sort(key=lambda c: c[0])
+    timings = {}
+    tsv = a.out / "timings.tsv"
+    if tsv.exists():
+        for line in tsv.read_text().splitlines():
+            name, secs = line.split("\t")
+            timings[name] = timings.get(name, 0.0) + float(secs)
+    record = load(a.out / "logs" / "record.json") or {}
+
+    # success.png: one group of bars per task (and the mean), one bar per variant.
+    fig, ax = plt.subplots(figsize=(8, 4))
+    groups = tasks + ["mean"]
+    width = 0.8 / len(VARIANTS)
+    for i, (key, name) in enumerate(VARIANTS):
+        r = results[key]
+        if not r:
+            continue
+        ys = [r["tasks"][t]["success_rate"] for t in tasks] + [r["mean_success"]]
+        xs = np.arange(len(groups)) + (i - (len(VARIANTS) - 1) / 2) * width
+        ax.bar(xs, ys, width, label=f"{name}")
+    ax.set_xticks(np.arange(len(groups)), groups)
+    ax.set_ylim(0, 1.3)
+    ax.set_yticks(np.linspace(0, 1, 6))
+    ax.set_ylabel("success rate (held-out seeds)")
+    n = next((r["tasks"][t]["episodes"] for r in results.values() if r for t in tasks), 0)
+    ax.set_title(f"MetaWorld, {n} episodes per task")
+    ax.legend(fontsize=8, loc="upper center", ncol=2)
+    fig.tight_layout()
+    fig.savefig(a.out / "success.png", dpi=120)
+    plt.close(fig)
+
+    # success_vs_step.png
+    if curve:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        steps = [c[0] for c in curve]
+        for t in tasks:
+            ax.plot(steps, [c[1]["tasks"][t]["success_rate"] for c in curve], marker="o", label=t)
+        ax.plot(steps, [c[1]["mean_success"] for c in curve], marker="s", color="black", label="mean")
+        ax.set_xlabel("training step")
+        ax.set_ylabel("success rate (held-out seeds)")
+        ax.set_ylim(0, 1.05)
+        ax.set_title("QuoVLA: success against training step")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(a.out / "success_vs_step.png", dpi=120)
+        plt.close(fig)
+
+    # training.png
+    fig, ax = plt.subplots(figsize=(6, 4))
+    losses = {}
+    for run, name in [("run-quovla", "QuoVLA"), ("run-no-quant", "no quotient")]:
+        train, val = metrics(a.out / run)
+        if train:
+            ax.plot([r["step"] for r in train], [r["l_q"] for r in train], alpha=0.6, label=f"{name}: flow loss (train)")
+        if val:
+            ax.plot([r["step"] for r in val], [r["flow_loss"] for r in val], marker="o", label=f"{name}: flow loss (validation)")
+            losses[run] = val[-1]
+    ax.set_yscale("log")
+    ax.set_xlabel("training step")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(a.out / "training.png", dpi=120)
+    plt.close(fig)
+
+    summary = {
+        "tasks": tasks,
+        "success": {
+            k: ({t: r["tasks"][t]["success_rate"] for t in tasks} | {"mean": r["mean_success"]}) if r else None
+            for k, r in results.items()
+        },
+        "episodes_per_task": n,
+        "curve": [{"step": s, "mean": r["mean_success"], **{t: r["tasks"][t]["success_rate"] for t in tasks}} for s, r in curve],
+        "latency_ms": results["quovla"]["latency_ms"] if results["quovla"] else None,
+        "validation": losses,
+        "demonstrations": {t: {"kept": v["kept"], "dropped": v["dropped"], "frames": v["frames"]} for t, v in record.get("tasks", {}).items()},
+        "stage_seconds": timings,
+        "total_seconds": round(sum(timings.values()), 1),
+    }
+    write(a.out / "report.json", json.dumps(summary, indent=1) + "\n")
+
+    lines = ["| policy | " + " | ".join(tasks) + " | mean |", "|---" * (len(tasks) + 2) + "|"]
+    for key, name in VARIANTS:
+        s = summary["success"][key]
+        if s:
+            lines.append(f"| {name} | " + " | ".join(f"{100 * s[t]:.0f} %" for t in tasks) + f" | {100 * s['mean']:.1f} % |")
+    lines += ["", f"{n} held-out episodes per task.", "", "| stage | seconds |", "|---|---|"]
+    lines += [f"| {k} | {v:.0f} |" for k, v in timings.items()]
+    lines += [f"| total | {summary['total_seconds']:.0f} |"]
+    if curve:
+        lines += ["", "| training step | " + " | ".join(tasks) + " | mean |", "|---" * (len(tasks) + 2) + "|"]
+        for c in summary["curve"]:
+            lines.append(f"| {c['step']} | " + " | ".join(f"{100 * c[t]:.0f} %" for t in tasks) + f" | {100 * c['mean']:.1f} % |")
+    write(a.out / "report.md", "\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
