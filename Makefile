@@ -11,7 +11,7 @@ SIM_VENV ?= .venv-sim
 PYTHON := $(VENV)/bin/python
 FIXTURES := fixtures
 
-.PHONY: all build test rust-test peer-test lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench sim sim-quick sim-venv
+.PHONY: all build test rust-test peer-test lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench sim sim-quick sim-test sim-venv
 OUT ?= out
 QUOVLA := $${CARGO_TARGET_DIR:-target}/release/quovla
 
@@ -57,7 +57,7 @@ serve: build
 	$(QUOVLA) serve --checkpoint $(OUT)/demo-run
 
 ## Everything CI checks: formatting, lints, Rust tests, and the peer tests against Python readers/writers.
-test: lint rust-test peer-test
+test: lint rust-test peer-test sim-test
 
 lint:
 	$(CARGO) fmt --all -- --check
@@ -101,6 +101,10 @@ sim: build sim-venv
 
 sim-quick: build sim-venv
 	SIM_QUICK=1 SIM_PYTHON=$(SIM_VENV)/bin/python bash sim/run.sh
+
+# The recorder's and evaluator's own tests (real MetaWorld, a stand-in policy server).
+sim-test: sim-venv
+	$(SIM_VENV)/bin/python -m pytest -q sim/tests
 
 sim-venv: $(SIM_VENV)/.installed
 

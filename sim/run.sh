@@ -14,7 +14,7 @@ if [ "$QUICK" = 1 ]; then
     STEPS="${SIM_STEPS:-40}"
     EVAL_EPISODES="${SIM_EPISODES:-3}"
     CURVE_EPISODES="${SIM_CURVE_EPISODES:-2}"
-    EVERY=20
+    EVERY=10
 else
     OUT="${SIM_OUT:-out/sim}"
     DEMOS="${SIM_DEMOS:-200}"

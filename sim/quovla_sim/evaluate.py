@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import json
+import multiprocessing as mp
 import os
 import sys
 import time
@@ -71,6 +72,12 @@ class ServedPolicy:
             if time.monotonic() > deadline:
                 raise ConnectionError(f"no policy server answered at {self.url} within {self.connect_timeout:.0f} s")
             time.sleep(0.5)
+
+    def probe(self) -> dict:
+        """The server's metadata, from a connection opened and closed at once."""
+        self.connect()
+        self.drop()
+        return self.metadata
 
     def drop(self) -> None:
         if self.client is not None:
@@ -143,6 +150,52 @@ def run_episode(cell: Cell, seed: int, policy: ServedPolicy | None, *, replan: i
     return False, steps, latencies
 
 
+def run_unit(arg: tuple[dict, dict]) -> dict:
+    """One task's slice of seeds on one connection: outcomes, latencies, reconnections."""
+    job, unit = arg
+    task = unit["task"]
+    policy = None
+    if job["url"]:
+        policy = ServedPolicy(job["url"], connect_timeout=job["connect_timeout"], infer_timeout=job["infer_timeout"])
+        policy.connect()
+    cell = Cell(task)
+    outcomes, latency = [], []
+    for i, seed in enumerate(unit["seeds"]):
+        filmed = unit["first"] and i < job["videos"]
+        retries = 0
+        while True:
+            video = [] if filmed else None
+            try:
+                ok, steps, lat = run_episode(cell, seed, policy, replan=job["replan"], blind=job["blind"], video=video)
+                break
+            except CONNECTION_ERRORS as e:
+                if policy is None:
+                    raise
+                retries += 1
+                print(f"{task} seed {seed}: {type(e).__name__}: {e}; reconnecting (retry {retries})", file=sys.stderr)
+                policy.drop()
+                if retries > job["max_retries"]:
+                    raise
+        latency += lat
+        outcomes.append({"seed": seed, "success": ok, "steps": steps, "retries": retries})
+        if video:
+            folder = Path(job["video_dir"])
+            folder.mkdir(parents=True, exist_ok=True)
+            per_frame = cell.control_dt * (1 if policy is None else job["replan"])
+            save_gif(video, folder / f"{task}-seed{seed}-{'success' if ok else 'failure'}.gif", fps=1.0 / per_frame)
+    result = {
+        "task": task,
+        "outcomes": outcomes,
+        "latency": latency,
+        "reconnects": policy.reconnects if policy else 0,
+        "max_control_steps": cell.max_control_steps,
+    }
+    cell.close()
+    if policy is not None:
+        policy.drop()
+    return result
+
+
 def save_gif(frames: list[dict[str, np.ndarray]], path: Path, fps: float) -> None:
     from PIL import Image
 
@@ -179,6 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--connect-timeout", type=float, default=120.0)
     p.add_argument("--infer-timeout", type=float, default=60.0)
     p.add_argument("--max-retries", type=int, default=3, help="per episode, after a connection failure")
+    p.add_argument("--jobs", type=int, default=max(1, os.cpu_count() or 1), help="evaluator processes (one connection each)")
     a = p.parse_args(argv)
     tasks = [t for t in a.tasks.split(",") if t]
     for t in tasks:
@@ -195,12 +249,33 @@ def main(argv: list[str] | None = None) -> int:
             overlap = sorted(seen & set(seeds))
             if overlap:
                 p.error(f"{t}: seeds {overlap[:5]}... were used for recording; pick another --seed-start")
-    policy = None
-    if a.url:
-        policy = ServedPolicy(a.url, connect_timeout=a.connect_timeout, infer_timeout=a.infer_timeout)
-        policy.connect()
+    # Units of work: each task's seeds in up to --jobs contiguous slices, run by a pool of
+    # processes with a connection each, so one simulates while another's query is in the model.
+    units = []
+    for task in tasks:
+        k = max(1, min(a.jobs, len(seeds)))
+        for j in range(k):
+            part = seeds[j * len(seeds) // k : (j + 1) * len(seeds) // k]
+            if part:
+                units.append({"task": task, "seeds": part, "first": j == 0})
     video_dir = a.video_dir or a.out.parent / (a.out.stem + "-videos")
+    job = {
+        "url": a.url,
+        "replan": a.replan_steps,
+        "blind": a.blind,
+        "videos": a.videos,
+        "video_dir": str(video_dir),
+        "connect_timeout": a.connect_timeout,
+        "infer_timeout": a.infer_timeout,
+        "max_retries": a.max_retries,
+    }
     t0 = time.time()
+    metadata = ServedPolicy(a.url, connect_timeout=a.connect_timeout, infer_timeout=a.infer_timeout).probe() if a.url else {}
+    if len(units) > 1 and a.jobs > 1:
+        with mp.get_context("spawn").Pool(min(a.jobs, len(units))) as pool:
+            done = pool.map(run_unit, [(job, u) for u in units])
+    else:
+        done = [run_unit((job, u)) for u in units]
     report = {
         "label": a.label or ("expert" if a.expert else ("blind" if a.blind else "policy")),
         "policy": "scripted expert (metaworld.policies)" if a.expert else "quovla serve via openpi-client",
@@ -209,43 +284,21 @@ def main(argv: list[str] | None = None) -> int:
         "replan_steps": None if a.expert else a.replan_steps,
         "action_repeat": ACTION_REPEAT,
         "seeds": [seeds[0], seeds[-1]] if seeds else [],
+        "checkpoint": metadata.get("checkpoint"),
+        "checkpoint_step": metadata.get("checkpoint_step"),
         "tasks": {},
     }
-    if policy is not None:
-        meta = policy.metadata
-        report["checkpoint"] = meta.get("checkpoint")
-        report["checkpoint_step"] = meta.get("checkpoint_step")
-    all_latency: list[float] = []
+    all_latency = [x for d in done for x in d["latency"]]
     for task in tasks:
-        cell = Cell(task)
-        outcomes = []
-        for i, seed in enumerate(seeds):
-            video = [] if i < a.videos else None
-            retries = 0
-            while True:
-                try:
-                    ok, steps, lat = run_episode(cell, seed, policy, replan=a.replan_steps, blind=a.blind, video=video)
-                    break
-                except CONNECTION_ERRORS as e:
-                    retries += 1
-                    print(f"{task} seed {seed}: {type(e).__name__}: {e}; reconnecting (retry {retries})", file=sys.stderr)
-                    policy.drop()
-                    if retries > a.max_retries:
-                        raise
-                    video = [] if i < a.videos else None
-            all_latency += lat
-            outcomes.append({"seed": seed, "success": ok, "steps": steps, "retries": retries})
-            if video:
-                video_dir.mkdir(parents=True, exist_ok=True)
-                save_gif(video, video_dir / f"{task}-seed{seed}-{'success' if ok else 'failure'}.gif", fps=1.0 / cell.control_dt if a.expert else 1.0 / (cell.control_dt * a.replan_steps))
-        cell.close()
+        mine = [d for d in done if d["task"] == task]
+        outcomes = sorted((o for d in mine for o in d["outcomes"]), key=lambda o: o["seed"])
         wins = [o for o in outcomes if o["success"]]
         report["tasks"][task] = {
             "success_rate": len(wins) / len(outcomes) if outcomes else 0.0,
             "successes": len(wins),
             "episodes": len(outcomes),
             "mean_steps_success": float(np.mean([o["steps"] for o in wins])) if wins else None,
-            "max_control_steps": cell.max_control_steps,
+            "max_control_steps": mine[0]["max_control_steps"],
             "retried_episodes": sum(o["retries"] > 0 for o in outcomes),
             "episodes_detail": outcomes,
         }
@@ -253,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     rates = [v["success_rate"] for v in report["tasks"].values()]
     report["mean_success"] = float(np.mean(rates)) if rates else 0.0
     report["latency_ms"] = percentiles(all_latency)
-    report["reconnects"] = policy.reconnects if policy else 0
+    report["reconnects"] = sum(d["reconnects"] for d in done)
     report["seconds"] = round(time.time() - t0, 1)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = a.out.with_name(a.out.name + ".part")

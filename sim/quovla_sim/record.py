@@ -96,6 +96,9 @@ def main(argv: list[str] | None = None) -> int:
         if t not in TASKS:
             p.error(f"unknown task {t!r}; known: {', '.join(TASKS)}")
     a.out.mkdir(parents=True, exist_ok=True)
+    # A log still named .part was being written when a run died: it is incomplete, drop it.
+    for part in a.out.glob("*/*.mcap.part"):
+        part.unlink()
     t0 = time.time()
     # Each job gets its own slice of seeds; a job whose expert fails moves on to its spare seeds.
     jobs = []

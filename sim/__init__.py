@@ -1,0 +1,1 @@
+"""The MetaWorld closed loop (sim/README.md)."""
