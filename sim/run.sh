@@ -26,6 +26,9 @@ fi
 QUOVLA="${QUOVLA:-${CARGO_TARGET_DIR:-target}/release/quovla}"
 PY="${SIM_PYTHON:-.venv-sim/bin/python}"
 HORIZON=10
+# SIM_ONLY_QUOVLA=1: train and evaluate QuoVLA (and the expert) only, for the curve against the
+# number of demonstrations (sim/README.md).
+ONLY_QUOVLA="${SIM_ONLY_QUOVLA:-0}"
 REPLAN="${SIM_REPLAN:-5}"
 
 [ -x "$QUOVLA" ] || { echo "no quovla binary at $QUOVLA (make build, or set QUOVLA)" >&2; exit 1; }
@@ -71,7 +74,7 @@ train() { # run-name
 derive configs/sim_metaworld.toml run-quovla
 derive configs/sim_metaworld_no_quant.toml run-no-quant
 stage train-quovla train run-quovla
-stage train-no-quant train run-no-quant
+[ "$ONLY_QUOVLA" = 1 ] || stage train-no-quant train run-no-quant
 
 # 4. Evaluate behind quovla serve, through openpi-client, on held-out seeds.
 SERVER_PID=""
@@ -101,6 +104,7 @@ eval_all() {
     [ -f "$OUT/eval/expert.json" ] || "$PY" -m sim.quovla_sim.evaluate --expert --out "$OUT/eval/expert.json" \
         --label expert --episodes "$EVAL_EPISODES" --record-json "$OUT/logs/record.json"
     evaluate "$OUT/run-quovla" "$OUT/eval/quovla.json" quovla "$EVAL_EPISODES"
+    [ "$ONLY_QUOVLA" = 1 ] && return 0
     evaluate "$OUT/run-no-quant" "$OUT/eval/no-quant.json" no-quant "$EVAL_EPISODES"
     evaluate "$OUT/run-quovla" "$OUT/eval/blind.json" blind "$EVAL_EPISODES" --blind --videos 1
 }
@@ -112,8 +116,9 @@ curve() { # every earlier checkpoint of the QuoVLA run, on fewer episodes
         evaluate "$OUT/run-quovla/checkpoints/$c" "$OUT/eval/curve-$c.json" "quovla@$c" "$CURVE_EPISODES" --videos 0
     done
 }
-stage curve curve
+[ "$ONLY_QUOVLA" = 1 ] || stage curve curve
 
 # 5. Pictures and the summary.
-stage report "$PY" -m sim.quovla_sim.report --out "$OUT"
+# SIM_DEMO_RUNS: other run folders (fewer demonstrations) to plot against this one.
+stage report "$PY" -m sim.quovla_sim.report --out "$OUT" ${SIM_DEMO_RUNS:+--demo-runs $SIM_DEMO_RUNS}
 cat "$OUT/report.md"

@@ -97,15 +97,18 @@ class ServedPolicy:
         except concurrent.futures.TimeoutError:
             # Closing the socket wakes the blocked receive in the worker thread.
             self.drop()
-            future.exception()
+            try:
+                future.exception(timeout=5)
+            except concurrent.futures.TimeoutError:
+                # Still blocked: abandon that thread; the next call gets a fresh one.
+                self._pool.shutdown(wait=False)
+                self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
             raise TimeoutError(f"no answer within {self.infer_timeout:.0f} s")
 
 
-class Blank:
-    """Constant grey images of each camera's shape."""
-
-    def __call__(self, images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        return {k: np.full_like(v, 128) for k, v in images.items()}
+def blank(images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Constant grey images of each camera's shape (the blind control)."""
+    return {k: np.full_like(v, 128) for k, v in images.items()}
 
 
 def observation(cell: Cell, images: dict[str, np.ndarray]) -> dict:
@@ -125,7 +128,6 @@ def run_episode(cell: Cell, seed: int, policy: ServedPolicy | None, *, replan: i
     plan: list[np.ndarray] = []
     latencies = []
     steps = 0
-    blank = Blank()
     while not cell.out_of_time():
         if policy is None:
             action = cell.expert_action()

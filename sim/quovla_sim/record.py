@@ -25,6 +25,18 @@ def log_name(task: str, seed: int) -> str:
     return f"{task}/seed_{seed:06d}.mcap"
 
 
+def logged_frames(path: Path) -> int:
+    """Control ticks in a finished log: its command messages, from the MCAP summary."""
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    if summary is None or summary.statistics is None:
+        raise ValueError(f"{path}: no MCAP summary (not written by this recorder?)")
+    ids = [cid for cid, ch in summary.channels.items() if ch.topic == "/robot/command"]
+    return sum(summary.statistics.channel_message_counts.get(cid, 0) for cid in ids)
+
+
 def record_one(out: Path, task: str, seed: int, cell=None) -> dict:
     """Runs the expert on one seed; writes the log only if it succeeded."""
     from .ros2_log import EpisodeLog
@@ -32,7 +44,7 @@ def record_one(out: Path, task: str, seed: int, cell=None) -> dict:
 
     path = out / log_name(task, seed)
     if path.exists():
-        return {"task": task, "seed": seed, "kept": True, "frames": None, "resumed": True}
+        return {"task": task, "seed": seed, "kept": True, "frames": logged_frames(path), "resumed": True}
     own = cell is None
     cell = cell or Cell(task)
     cell.reset(seed)

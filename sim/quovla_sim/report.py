@@ -44,6 +44,23 @@ def metrics(run: Path) -> tuple[list[dict], list[dict]]:
     return train, val
 
 
+def success_line(path: Path, points: list[tuple[int, dict]], tasks: list[str], xlabel: str, title: str) -> None:
+    """Success per task and mean (y) against `points`' x, one eval.json per point."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    xs = [x for x, _ in points]
+    for t in tasks:
+        ax.plot(xs, [r["tasks"][t]["success_rate"] for _, r in points], marker="o", label=t)
+    ax.plot(xs, [r["mean_success"] for _, r in points], marker="s", color="black", label="mean")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("success rate (held-out seeds)")
+    ax.set_ylim(0, 1.05)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def write(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".part")
     tmp.write_text(text)
@@ -53,6 +70,7 @@ def write(path: Path, text: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--demo-runs", type=Path, nargs="*", default=[], help="run folders with fewer demonstrations")
     a = p.parse_args(argv)
     ev = a.out / "eval"
     results = {k: load(ev / f"{k}.json") for k, _ in VARIANTS}
@@ -96,19 +114,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # success_vs_step.png
     if curve:
-        fig, ax = plt.subplots(figsize=(6, 4))
-        steps = [c[0] for c in curve]
-        for t in tasks:
-            ax.plot(steps, [c[1]["tasks"][t]["success_rate"] for c in curve], marker="o", label=t)
-        ax.plot(steps, [c[1]["mean_success"] for c in curve], marker="s", color="black", label="mean")
-        ax.set_xlabel("training step")
-        ax.set_ylabel("success rate (held-out seeds)")
-        ax.set_ylim(0, 1.05)
-        ax.set_title("QuoVLA: success against training step")
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(a.out / "success_vs_step.png", dpi=120)
-        plt.close(fig)
+        success_line(a.out / "success_vs_step.png", curve, tasks, "training step", "QuoVLA: success against training step")
 
     # training.png
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -127,6 +133,18 @@ def main(argv: list[str] | None = None) -> int:
     fig.savefig(a.out / "training.png", dpi=120)
     plt.close(fig)
 
+    # success_vs_demos.png: this run and the --demo-runs, by demonstrations per task.
+    by_demos = []
+    for run in [a.out, *a.demo_runs]:
+        r = load(run / "eval" / "quovla.json")
+        rec = load(run / "logs" / "record.json")
+        if r and rec:
+            by_demos.append((rec["episodes_requested"], r))
+    by_demos.sort(key=lambda d: d[0])
+    if len(by_demos) > 1:
+        success_line(a.out / "success_vs_demos.png", by_demos, tasks, "expert demonstrations per task",
+                     "QuoVLA: success against demonstrations (same steps)")
+
     summary = {
         "tasks": tasks,
         "success": {
@@ -135,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         },
         "episodes_per_task": n,
         "curve": [{"step": s, "mean": r["mean_success"], **{t: r["tasks"][t]["success_rate"] for t in tasks}} for s, r in curve],
+        "by_demonstrations": [{"demos_per_task": k, "mean": r["mean_success"], **{t: r["tasks"][t]["success_rate"] for t in tasks}} for k, r in by_demos],
         "latency_ms": results["quovla"]["latency_ms"] if results["quovla"] else None,
         "validation": losses,
         "demonstrations": {t: {"kept": v["kept"], "dropped": v["dropped"], "frames": v["frames"]} for t, v in record.get("tasks", {}).items()},
@@ -155,6 +174,10 @@ def main(argv: list[str] | None = None) -> int:
         lines += ["", "| training step | " + " | ".join(tasks) + " | mean |", "|---" * (len(tasks) + 2) + "|"]
         for c in summary["curve"]:
             lines.append(f"| {c['step']} | " + " | ".join(f"{100 * c[t]:.0f} %" for t in tasks) + f" | {100 * c['mean']:.1f} % |")
+    if len(by_demos) > 1:
+        lines += ["", "| demonstrations per task | " + " | ".join(tasks) + " | mean |", "|---" * (len(tasks) + 2) + "|"]
+        for d in summary["by_demonstrations"]:
+            lines.append(f"| {d['demos_per_task']} | " + " | ".join(f"{100 * d[t]:.0f} %" for t in tasks) + f" | {100 * d['mean']:.1f} % |")
     write(a.out / "report.md", "\n".join(lines) + "\n")
     return 0
 

@@ -100,11 +100,13 @@ def test_an_exception_while_logging_discards_the_partial_log(tmp_path):
 
 class StandInServer:
     """openpi's protocol (metadata on connect, msgpack observation → actions), answering a
-    constant chunk; `drop_after` closes the connection at that request, once."""
+    constant chunk; `drop_after` closes the connection at that request, once; `stall_at`
+    leaves that request unanswered, once."""
 
-    def __init__(self, actions: np.ndarray, drop_after: int | None = None) -> None:
+    def __init__(self, actions: np.ndarray, drop_after: int | None = None, stall_at: int | None = None) -> None:
         self.actions = actions.astype(np.float32)
         self.drop_after = drop_after
+        self.stall_at = stall_at
         self.requests = 0
         self.observations: list[dict] = []
         self._server = serve(self._handler, "127.0.0.1", 0, compression=None, max_size=None, process_request=self._http)
@@ -125,6 +127,9 @@ class StandInServer:
                 self.drop_after = None
                 ws.close()
                 return
+            if self.stall_at is not None and self.requests == self.stall_at:
+                self.stall_at = None
+                continue  # never answers this one; the client must give up on it
             ws.send(msgpack_numpy.packb({"actions": self.actions}))
 
     def close(self):
@@ -167,6 +172,17 @@ def test_the_evaluator_reconnects_after_a_dropped_connection_and_reruns_the_epis
     # The episode ran again from its start: 3 requests lost, then all 25 of a full episode.
     assert server.requests == 3 + 25
     assert all((o["observation/image"] == 128).all() for o in server.observations)
+
+
+def test_an_unanswered_query_times_out_and_the_episode_reruns(tmp_path):
+    server = StandInServer(np.zeros((10, 4)), stall_at=2)
+    try:
+        r = run_eval(tmp_path, server, "--infer-timeout", "1")
+    finally:
+        server.close()
+    t = r["tasks"]["reach-v3"]
+    assert t["episodes_detail"][0]["retries"] == 1 and t["episodes"] == 1
+    assert server.requests == 2 + 25
 
 
 def test_seeds_used_for_recording_are_refused(tmp_path):
