@@ -95,7 +95,7 @@ bench: venv
 	bash bench/run.sh
 
 # The closed loop in MetaWorld (sim/README.md): record → convert → train → serve → success rate.
-# About 80 minutes on 2 cores; `make sim-quick` (SIM_QUICK=1) is the few-minute variant.
+# About 60 minutes on 2 cores; `make sim-quick` (SIM_QUICK=1) is the few-minute variant.
 sim: build sim-venv
 	SIM_PYTHON=$(SIM_VENV)/bin/python bash sim/run.sh
 

@@ -133,17 +133,33 @@ def main(argv: list[str] | None = None) -> int:
     fig.savefig(a.out / "training.png", dpi=120)
     plt.close(fig)
 
-    # success_vs_demos.png: this run and the --demo-runs, by demonstrations per task.
-    by_demos = []
+    # success_vs_demos.png: this run and the --demo-runs, by demonstrations per task, for both
+    # objectives.
+    by_demos: dict[str, list[tuple[int, dict]]] = {"quovla": [], "no-quant": []}
     for run in [a.out, *a.demo_runs]:
-        r = load(run / "eval" / "quovla.json")
         rec = load(run / "logs" / "record.json")
-        if r and rec:
-            by_demos.append((rec["episodes_requested"], r))
-    by_demos.sort(key=lambda d: d[0])
-    if len(by_demos) > 1:
-        success_line(a.out / "success_vs_demos.png", by_demos, tasks, "expert demonstrations per task",
-                     "QuoVLA: success against demonstrations (same steps)")
+        for key in by_demos:
+            r = load(run / "eval" / f"{key}.json")
+            if r and rec:
+                by_demos[key].append((rec["episodes_requested"], r))
+    for points in by_demos.values():
+        points.sort(key=lambda d: d[0])
+    if len(by_demos["quovla"]) > 1:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for key, style, name in [("quovla", "-", "QuoVLA"), ("no-quant", "--", "no quotient")]:
+            points = by_demos[key]
+            xs = [x for x, _ in points]
+            for i, t in enumerate(tasks):
+                ax.plot(xs, [r["tasks"][t]["success_rate"] for _, r in points], style, marker="o", color=f"C{i}", label=f"{name}: {t}")
+            ax.plot(xs, [r["mean_success"] for _, r in points], style, marker="s", color="black", label=f"{name}: mean")
+        ax.set_xlabel("expert demonstrations per task")
+        ax.set_ylabel("success rate (held-out seeds)")
+        ax.set_ylim(0, 1.05)
+        ax.set_title("Success against demonstrations (3000 steps each)")
+        ax.legend(fontsize=6, ncol=2)
+        fig.tight_layout()
+        fig.savefig(a.out / "success_vs_demos.png", dpi=120)
+        plt.close(fig)
 
     summary = {
         "tasks": tasks,
@@ -153,7 +169,11 @@ def main(argv: list[str] | None = None) -> int:
         },
         "episodes_per_task": n,
         "curve": [{"step": s, "mean": r["mean_success"], **{t: r["tasks"][t]["success_rate"] for t in tasks}} for s, r in curve],
-        "by_demonstrations": [{"demos_per_task": k, "mean": r["mean_success"], **{t: r["tasks"][t]["success_rate"] for t in tasks}} for k, r in by_demos],
+        "by_demonstrations": [
+            {"policy": key, "demos_per_task": k, "mean": r["mean_success"], **{t: r["tasks"][t]["success_rate"] for t in tasks}}
+            for key, points in by_demos.items()
+            for k, r in points
+        ],
         "latency_ms": results["quovla"]["latency_ms"] if results["quovla"] else None,
         "validation": losses,
         "demonstrations": {t: {"kept": v["kept"], "dropped": v["dropped"], "frames": v["frames"]} for t, v in record.get("tasks", {}).items()},
@@ -174,10 +194,10 @@ def main(argv: list[str] | None = None) -> int:
         lines += ["", "| training step | " + " | ".join(tasks) + " | mean |", "|---" * (len(tasks) + 2) + "|"]
         for c in summary["curve"]:
             lines.append(f"| {c['step']} | " + " | ".join(f"{100 * c[t]:.0f} %" for t in tasks) + f" | {100 * c['mean']:.1f} % |")
-    if len(by_demos) > 1:
-        lines += ["", "| demonstrations per task | " + " | ".join(tasks) + " | mean |", "|---" * (len(tasks) + 2) + "|"]
+    if len(by_demos["quovla"]) > 1:
+        lines += ["", "| policy | demonstrations per task | " + " | ".join(tasks) + " | mean |", "|---" * (len(tasks) + 3) + "|"]
         for d in summary["by_demonstrations"]:
-            lines.append(f"| {d['demos_per_task']} | " + " | ".join(f"{100 * d[t]:.0f} %" for t in tasks) + f" | {100 * d['mean']:.1f} % |")
+            lines.append(f"| {d['policy']} | {d['demos_per_task']} | " + " | ".join(f"{100 * d[t]:.0f} %" for t in tasks) + f" | {100 * d['mean']:.1f} % |")
     write(a.out / "report.md", "\n".join(lines) + "\n")
     return 0
 
