@@ -37,11 +37,11 @@ TIMINGS="$OUT/timings.tsv"
 touch "$TIMINGS"
 stage() { # name command...: runs and times one stage
     local name="$1"; shift
-    local t0; t0=$(date +%s.%N)
+    local t0; t0=$(date +%s%N)
     echo "== $name"
     "$@"
-    local t1; t1=$(date +%s.%N)
-    printf '%s\t%.1f\n' "$name" "$(echo "$t1 - $t0" | bc)" >> "$TIMINGS"
+    local ms=$((($(date +%s%N) - t0) / 1000000))
+    printf '%s\t%d.%03d\n' "$name" $((ms / 1000)) $((ms % 1000)) >> "$TIMINGS"
 }
 
 # 1. Record: the experts' successful episodes, one MCAP per episode (resumes).
