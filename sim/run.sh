@@ -45,7 +45,7 @@ stage() { # name command...: runs and times one stage
 }
 
 # 1. Record: the experts' successful episodes, one MCAP per episode (resumes).
-stage record "$PY" -m sim.quovla_sim.record --out "$OUT/logs" --episodes "$DEMOS"
+stage record "$PY" -m sim.quovla_sim.record --out "$OUT/logs" --episodes "$DEMOS" --hold "${SIM_HOLD:-0}"
 
 # 2. Convert, check, chunk.
 convert() {

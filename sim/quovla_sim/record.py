@@ -37,8 +37,10 @@ def logged_frames(path: Path) -> int:
     return sum(summary.statistics.channel_message_counts.get(cid, 0) for cid in ids)
 
 
-def record_one(out: Path, task: str, seed: int, cell=None) -> dict:
-    """Runs the expert on one seed; writes the log only if it succeeded."""
+def record_one(out: Path, task: str, seed: int, cell=None, hold: int = 0) -> dict:
+    """Runs the expert on one seed; writes the log only if it succeeded. `hold` more control
+    steps are logged after the first success (the expert keeps acting), as an operator holds
+    the pose a moment before stopping the recording."""
     from .ros2_log import EpisodeLog
     from .scene import Cell
 
@@ -50,19 +52,23 @@ def record_one(out: Path, task: str, seed: int, cell=None) -> dict:
     cell.reset(seed)
     frames = []
     success = False
+    extra = 0
     while not cell.out_of_time():
         images = cell.images()
         state = cell.state()
         action = cell.expert_action()
         frames.append((images, state, action))
-        if cell.act(action):
-            success = True
-            break
+        success = cell.act(action) or success
+        if success:
+            if extra >= hold:
+                break
+            extra += 1
     result = {"task": task, "seed": seed, "kept": success, "frames": len(frames), "env_steps": cell.env_steps}
     if success:
         start = CLOCK_BASE_NS + seed * 1_000_000_000_000
         dt = int(round(cell.control_dt * 1e9))
-        log = EpisodeLog(path, {"task": task, "seed": seed, "prompt": cell.prompt, "control_dt_s": cell.control_dt})
+        meta = {"task": task, "seed": seed, "prompt": cell.prompt, "control_dt_s": cell.control_dt, "hold_steps": hold}
+        log = EpisodeLog(path, meta)
         try:
             log.task(cell.prompt, start)
             for i, (images, state, action) in enumerate(frames):
@@ -76,8 +82,8 @@ def record_one(out: Path, task: str, seed: int, cell=None) -> dict:
     return result
 
 
-def _worker(args: tuple[str, str, list[int], int]) -> list[dict]:
-    out, task, seeds, want = args
+def _worker(args: tuple[str, str, list[int], int, int]) -> list[dict]:
+    out, task, seeds, want, hold = args
     from .scene import Cell
 
     cell = Cell(task)
@@ -86,7 +92,7 @@ def _worker(args: tuple[str, str, list[int], int]) -> list[dict]:
     for seed in seeds:
         if kept >= want:
             break
-        r = record_one(Path(out), task, seed, cell)
+        r = record_one(Path(out), task, seed, cell, hold)
         kept += r["kept"]
         results.append(r)
     cell.close()
@@ -102,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tasks", default=",".join(TASKS))
     p.add_argument("--seed-start", type=int, default=0)
     p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1))
+    p.add_argument("--hold", type=int, default=0, help="control steps logged after the first success")
     a = p.parse_args(argv)
     tasks = [t for t in a.tasks.split(",") if t]
     for t in tasks:
@@ -120,11 +127,11 @@ def main(argv: list[str] | None = None) -> int:
         start = a.seed_start
         for want in share:
             span = want * 2 + 10
-            jobs.append((str(a.out), t, list(range(start, start + span)), want))
+            jobs.append((str(a.out), t, list(range(start, start + span)), want, a.hold))
             start += span
     with mp.get_context("spawn").Pool(min(a.workers, len(jobs))) as pool:
         results = [r for rs in pool.imap_unordered(_worker, jobs) for r in rs]
-    summary = {"tasks": {}, "seconds": round(time.time() - t0, 1), "episodes_requested": a.episodes}
+    summary = {"tasks": {}, "seconds": round(time.time() - t0, 1), "episodes_requested": a.episodes, "hold": a.hold}
     for t in tasks:
         rs = sorted((r for r in results if r["task"] == t), key=lambda r: r["seed"])
         kept = [r["seed"] for r in rs if r["kept"]]

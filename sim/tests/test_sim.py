@@ -211,3 +211,11 @@ def test_parallel_evaluators_cover_every_seed_once(tmp_path):
     assert [e["seed"] for e in t["episodes_detail"]] == [100000, 100001, 100002]
     assert server.requests == 3 * 25
     assert r["latency_ms"]["n"] == 3 * 25
+
+
+def test_hold_logs_that_many_control_steps_past_the_first_success(tmp_path):
+    plain = record.record_one(tmp_path / "a", "reach-v3", 4)
+    held = record.record_one(tmp_path / "b", "reach-v3", 4, hold=3)
+    assert plain["kept"] and held["kept"]
+    assert held["frames"] == plain["frames"] + 3
+    assert record.logged_frames(tmp_path / "b" / record.log_name("reach-v3", 4)) == held["frames"]
