@@ -115,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
         if t not in TASKS:
             p.error(f"unknown task {t!r}; known: {', '.join(TASKS)}")
     a.out.mkdir(parents=True, exist_ok=True)
+    previous = a.out / "record.json"
+    if previous.exists() and json.loads(previous.read_text()).get("hold", 0) != a.hold:
+        p.error(f"{a.out} holds logs recorded with another --hold; delete it or use another --out")
     # A log still named .part was being written when a run died: it is incomplete, drop it.
     for part in a.out.glob("*/*.mcap.part"):
         part.unlink()
