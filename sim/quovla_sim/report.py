@@ -144,10 +144,13 @@ def main(argv: list[str] | None = None) -> int:
                 by_demos[key].append((rec["episodes_requested"], r))
     for points in by_demos.values():
         points.sort(key=lambda d: d[0])
-    if len(by_demos["quovla"]) > 1:
+    several = any(len(points) > 1 for points in by_demos.values())
+    if several:
         fig, ax = plt.subplots(figsize=(6, 4))
         for key, style, name in [("quovla", "-", "QuoVLA"), ("no-quant", "--", "no quotient")]:
             points = by_demos[key]
+            if len(points) < 2:
+                continue
             xs = [x for x, _ in points]
             for i, t in enumerate(tasks):
                 ax.plot(xs, [r["tasks"][t]["success_rate"] for _, r in points], style, marker="o", color=f"C{i}", label=f"{name}: {t}")
@@ -194,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
         lines += ["", "| training step | " + " | ".join(tasks) + " | mean |", "|---" * (len(tasks) + 2) + "|"]
         for c in summary["curve"]:
             lines.append(f"| {c['step']} | " + " | ".join(f"{100 * c[t]:.0f} %" for t in tasks) + f" | {100 * c['mean']:.1f} % |")
-    if len(by_demos["quovla"]) > 1:
+    if several:
         lines += ["", "| policy | demonstrations per task | " + " | ".join(tasks) + " | mean |", "|---" * (len(tasks) + 3) + "|"]
         for d in summary["by_demonstrations"]:
             lines.append(f"| {d['policy']} | {d['demos_per_task']} | " + " | ".join(f"{100 * d[t]:.0f} %" for t in tasks) + f" | {100 * d['mean']:.1f} % |")
