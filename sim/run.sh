@@ -26,9 +26,10 @@ fi
 QUOVLA="${QUOVLA:-${CARGO_TARGET_DIR:-target}/release/quovla}"
 PY="${SIM_PYTHON:-.venv-sim/bin/python}"
 HORIZON=10
-# SIM_ONLY_QUOVLA=1: train and evaluate QuoVLA (and the expert) only, for the curve against the
-# number of demonstrations (sim/README.md).
-ONLY_QUOVLA="${SIM_ONLY_QUOVLA:-0}"
+# Which objectives to train and evaluate (the expert is always evaluated; the blind control and
+# the curve need quovla): SIM_OBJECTIVES=no-quant for the experiments in sim/README.md.
+OBJECTIVES=" ${SIM_OBJECTIVES:-quovla no-quant} "
+wants() { [[ "$OBJECTIVES" == *" $1 "* ]]; }
 REPLAN="${SIM_REPLAN:-5}"
 
 [ -x "$QUOVLA" ] || { echo "no quovla binary at $QUOVLA (make build, or set QUOVLA)" >&2; exit 1; }
@@ -73,8 +74,8 @@ train() { # run-name
 }
 derive configs/sim_metaworld.toml run-quovla
 derive configs/sim_metaworld_no_quant.toml run-no-quant
-stage train-quovla train run-quovla
-[ "$ONLY_QUOVLA" = 1 ] || stage train-no-quant train run-no-quant
+wants quovla && stage train-quovla train run-quovla
+wants no-quant && stage train-no-quant train run-no-quant
 
 # 4. Evaluate behind quovla serve, through openpi-client, on held-out seeds.
 SERVER_PID=""
@@ -103,10 +104,13 @@ evaluate() { # checkpoint out.json label episodes [extra evaluator flags]
 eval_all() {
     [ -f "$OUT/eval/expert.json" ] || "$PY" -m sim.quovla_sim.evaluate --expert --out "$OUT/eval/expert.json" \
         --label expert --episodes "$EVAL_EPISODES" --record-json "$OUT/logs/record.json"
-    evaluate "$OUT/run-quovla" "$OUT/eval/quovla.json" quovla "$EVAL_EPISODES"
-    [ "$ONLY_QUOVLA" = 1 ] && return 0
-    evaluate "$OUT/run-no-quant" "$OUT/eval/no-quant.json" no-quant "$EVAL_EPISODES"
-    evaluate "$OUT/run-quovla" "$OUT/eval/blind.json" blind "$EVAL_EPISODES" --blind --videos 1
+    if wants quovla; then
+        evaluate "$OUT/run-quovla" "$OUT/eval/quovla.json" quovla "$EVAL_EPISODES"
+        evaluate "$OUT/run-quovla" "$OUT/eval/blind.json" blind "$EVAL_EPISODES" --blind --videos 1
+    fi
+    if wants no-quant; then
+        evaluate "$OUT/run-no-quant" "$OUT/eval/no-quant.json" no-quant "$EVAL_EPISODES"
+    fi
 }
 stage evaluate eval_all
 curve() { # every earlier checkpoint of the QuoVLA run, on fewer episodes
@@ -116,7 +120,7 @@ curve() { # every earlier checkpoint of the QuoVLA run, on fewer episodes
         evaluate "$OUT/run-quovla/checkpoints/$c" "$OUT/eval/curve-$c.json" "quovla@$c" "$CURVE_EPISODES" --videos 0
     done
 }
-[ "$ONLY_QUOVLA" = 1 ] || stage curve curve
+wants quovla && stage curve curve
 
 # 5. Pictures and the summary.
 # SIM_DEMO_RUNS: other run folders (fewer demonstrations) to plot against this one.
