@@ -114,6 +114,13 @@ def main(argv: list[str] | None = None) -> int:
     for t in tasks:
         if t not in TASKS:
             p.error(f"unknown task {t!r}; known: {', '.join(TASKS)}")
+    if a.episodes < 1 or a.hold < 0 or a.workers < 1:
+        p.error("--episodes and --workers must be at least 1, --hold at least 0")
+    for t in tasks:
+        have = len(list((a.out / t).glob("*.mcap")))
+        if have > a.episodes:
+            # convert reads the whole folder: the extra logs would train the policy too.
+            p.error(f"{a.out / t} already holds {have} logs, more than --episodes {a.episodes}; use another --out")
     a.out.mkdir(parents=True, exist_ok=True)
     previous = a.out / "record.json"
     if previous.exists() and json.loads(previous.read_text()).get("hold", 0) != a.hold:
