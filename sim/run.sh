@@ -81,28 +81,37 @@ wants no-quant && stage train-no-quant train run-no-quant
 SERVER_PID=""
 serve() { # checkpoint → sets URL
     local log="$OUT/eval/serve.log"
+    rm -f "$log.out"  # never read the previous server's address
     "$QUOVLA" serve --checkpoint "$1" --port 0 --stats-every 0 > "$log.out" 2> "$log" &
     SERVER_PID=$!
     for _ in $(seq 1 600); do
-        URL=$(sed -n 's/^listening on \(ws:\/\/.*\)$/\1/p' "$log.out")
+        URL=$(sed -n 's/^listening on \(ws:\/\/.*\)$/\1/p' "$log.out" 2>/dev/null || true)
         [ -n "$URL" ] && return 0
         kill -0 "$SERVER_PID" 2>/dev/null || { cat "$log" >&2; return 1; }
         sleep 0.1
     done
     echo "quovla serve did not start" >&2; return 1
 }
-unserve() { [ -z "$SERVER_PID" ] || { kill "$SERVER_PID"; wait "$SERVER_PID" || true; SERVER_PID=""; }; }
+unserve() {
+    if [ -n "$SERVER_PID" ]; then
+        kill "$SERVER_PID" 2>/dev/null || true
+        wait "$SERVER_PID" 2>/dev/null || true
+        SERVER_PID=""
+    fi
+}
 trap unserve EXIT
+trap 'unserve; exit 130' INT TERM
+done_json() { "$PY" -c 'import json, sys; json.load(open(sys.argv[1]))' "$1" 2>/dev/null; }
 evaluate() { # checkpoint out.json label episodes [extra evaluator flags]
     local ckpt="$1" out="$2" label="$3" n="$4"; shift 4
-    [ -f "$out" ] && { echo "$out exists"; return 0; }
+    if done_json "$out"; then echo "$out exists"; return 0; fi
     serve "$ckpt"
     "$PY" -m sim.quovla_sim.evaluate --url "$URL" --out "$out" --label "$label" --episodes "$n" \
         --replan-steps "$REPLAN" --record-json "$OUT/logs/record.json" "$@"
     unserve
 }
 eval_all() {
-    [ -f "$OUT/eval/expert.json" ] || "$PY" -m sim.quovla_sim.evaluate --expert --out "$OUT/eval/expert.json" \
+    done_json "$OUT/eval/expert.json" || "$PY" -m sim.quovla_sim.evaluate --expert --out "$OUT/eval/expert.json" \
         --label expert --episodes "$EVAL_EPISODES" --record-json "$OUT/logs/record.json"
     if wants quovla; then
         evaluate "$OUT/run-quovla" "$OUT/eval/quovla.json" quovla "$EVAL_EPISODES"

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import websockets.exceptions
 
+from .files import write_json
 from .scene import ACTION_REPEAT, TASKS, Cell
 
 HELD_OUT_SEED_START = 100_000
@@ -63,12 +64,17 @@ class ServedPolicy:
         deadline = time.monotonic() + self.connect_timeout
         while True:
             if self._healthz():
+                # The client's constructor waits for the metadata frame without a deadline.
+                future = self._pool.submit(WebsocketClientPolicy, host=self.url)
                 try:
-                    self.client = WebsocketClientPolicy(host=self.url)
+                    self.client = future.result(timeout=max(1.0, deadline - time.monotonic()))
                     self.metadata = self.client.get_server_metadata()
                     return
-                except OSError:
-                    pass
+                except concurrent.futures.TimeoutError:
+                    self._pool.shutdown(wait=False)
+                    self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+                except CONNECTION_ERRORS:
+                    pass  # refused, 503 over the connection limit, closed mid-handshake
             if time.monotonic() > deadline:
                 raise ConnectionError(f"no policy server answered at {self.url} within {self.connect_timeout:.0f} s")
             time.sleep(0.5)
@@ -311,9 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     report["reconnects"] = sum(d["reconnects"] for d in done)
     report["seconds"] = round(time.time() - t0, 1)
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = a.out.with_name(a.out.name + ".part")
-    tmp.write_text(json.dumps(report, indent=1) + "\n")
-    os.replace(tmp, a.out)
+    write_json(a.out, report)
     print(f"{report['label']}: mean success {report['mean_success']:.3f} in {report['seconds']} s")
     return 0
 

@@ -155,9 +155,9 @@ def main(argv: list[str] | None = None) -> int:
         }
         if len(kept) < a.episodes:
             print(f"{t}: only {len(kept)} of {a.episodes} expert episodes succeeded", file=sys.stderr)
-    tmp = a.out / "record.json.part"
-    tmp.write_text(json.dumps(summary, indent=1) + "\n")
-    os.replace(tmp, a.out / "record.json")
+    from .files import write_json
+
+    write_json(a.out / "record.json", summary)
     for t, s in summary["tasks"].items():
         print(f"{t}: kept {s['kept']}, dropped {s['dropped']}, {s['frames']} frames")
     print(f"recorded in {summary['seconds']} s")

@@ -63,7 +63,10 @@ def success_line(path: Path, points: list[tuple[int, dict]], tasks: list[str], x
 
 def write(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".part")
-    tmp.write_text(text)
+    with tmp.open("w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
