@@ -35,7 +35,8 @@ HELD_OUT_SEED_START = 100_000
 
 # What a server that went away looks like from the client: the socket closing under a call,
 # a refused reconnection, a deadline passing, or the server's own error text (RuntimeError).
-CONNECTION_ERRORS = (OSError, ConnectionError, TimeoutError, RuntimeError, websockets.exceptions.WebSocketException)
+# (ConnectionError and TimeoutError are OSErrors.)
+CONNECTION_ERRORS = (OSError, RuntimeError, websockets.exceptions.WebSocketException)
 
 
 class ServedPolicy:
@@ -78,12 +79,6 @@ class ServedPolicy:
             if time.monotonic() > deadline:
                 raise ConnectionError(f"no policy server answered at {self.url} within {self.connect_timeout:.0f} s")
             time.sleep(0.5)
-
-    def probe(self) -> dict:
-        """The server's metadata, from a connection opened and closed at once."""
-        self.connect()
-        self.drop()
-        return self.metadata
 
     def drop(self) -> None:
         if self.client is not None:
@@ -196,6 +191,7 @@ def run_unit(arg: tuple[dict, dict]) -> dict:
         "outcomes": outcomes,
         "latency": latency,
         "reconnects": policy.reconnects if policy else 0,
+        "metadata": policy.metadata if policy else {},
         "max_control_steps": cell.max_control_steps,
     }
     cell.close()
@@ -278,12 +274,12 @@ def main(argv: list[str] | None = None) -> int:
         "max_retries": a.max_retries,
     }
     t0 = time.time()
-    metadata = ServedPolicy(a.url, connect_timeout=a.connect_timeout, infer_timeout=a.infer_timeout).probe() if a.url else {}
     if len(units) > 1 and a.jobs > 1:
         with mp.get_context("spawn").Pool(min(a.jobs, len(units))) as pool:
             done = pool.map(run_unit, [(job, u) for u in units])
     else:
         done = [run_unit((job, u)) for u in units]
+    metadata = done[0]["metadata"] if done else {}
     report = {
         "label": a.label or ("expert" if a.expert else ("blind" if a.blind else "policy")),
         "policy": "scripted expert (metaworld.policies)" if a.expert else "quovla serve via openpi-client",

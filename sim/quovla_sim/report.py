@@ -44,18 +44,24 @@ def metrics(run: Path) -> tuple[list[dict], list[dict]]:
     return train, val
 
 
-def success_line(path: Path, points: list[tuple[int, dict]], tasks: list[str], xlabel: str, title: str) -> None:
-    """Success per task and mean (y) against `points`' x, one eval.json per point."""
+Points = list[tuple[int, dict]]  # (x, eval.json), sorted by x
+
+
+def success_line(path: Path, series: list[tuple[str, str, Points]], tasks: list[str], xlabel: str, title: str) -> None:
+    """Success per task and mean (y) against each series' x, one line style per series
+    (name, matplotlib style, points); an unnamed series labels its lines by task alone."""
     fig, ax = plt.subplots(figsize=(6, 4))
-    xs = [x for x, _ in points]
-    for t in tasks:
-        ax.plot(xs, [r["tasks"][t]["success_rate"] for _, r in points], marker="o", label=t)
-    ax.plot(xs, [r["mean_success"] for _, r in points], marker="s", color="black", label="mean")
+    for name, style, points in series:
+        prefix = f"{name}: " if name else ""
+        xs = [x for x, _ in points]
+        for i, t in enumerate(tasks):
+            ax.plot(xs, [r["tasks"][t]["success_rate"] for _, r in points], style, marker="o", color=f"C{i}", label=prefix + t)
+        ax.plot(xs, [r["mean_success"] for _, r in points], style, marker="s", color="black", label=prefix + "mean")
     ax.set_xlabel(xlabel)
     ax.set_ylabel("success rate (held-out seeds)")
     ax.set_ylim(0, 1.05)
     ax.set_title(title)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8 if len(series) == 1 else 6, ncol=len(series))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -117,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # success_vs_step.png
     if curve:
-        success_line(a.out / "success_vs_step.png", curve, tasks, "training step", "QuoVLA: success against training step")
+        success_line(a.out / "success_vs_step.png", [("", "-", curve)], tasks, "training step", "QuoVLA: success against training step")
 
     # training.png
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -149,23 +155,14 @@ def main(argv: list[str] | None = None) -> int:
         points.sort(key=lambda d: d[0])
     several = any(len(points) > 1 for points in by_demos.values())
     if several:
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for key, style, name in [("quovla", "-", "QuoVLA"), ("no-quant", "--", "no quotient")]:
-            points = by_demos[key]
-            if len(points) < 2:
-                continue
-            xs = [x for x, _ in points]
-            for i, t in enumerate(tasks):
-                ax.plot(xs, [r["tasks"][t]["success_rate"] for _, r in points], style, marker="o", color=f"C{i}", label=f"{name}: {t}")
-            ax.plot(xs, [r["mean_success"] for _, r in points], style, marker="s", color="black", label=f"{name}: mean")
-        ax.set_xlabel("expert demonstrations per task")
-        ax.set_ylabel("success rate (held-out seeds)")
-        ax.set_ylim(0, 1.05)
-        ax.set_title("Success against demonstrations (3000 steps each)")
-        ax.legend(fontsize=6, ncol=2)
-        fig.tight_layout()
-        fig.savefig(a.out / "success_vs_demos.png", dpi=120)
-        plt.close(fig)
+        series = [
+            (name, style, by_demos[key])
+            for key, style, name in [("quovla", "-", "QuoVLA"), ("no-quant", "--", "no quotient")]
+            if len(by_demos[key]) > 1
+        ]
+        steps = {r.get("checkpoint_step") for _, _, points in series for _, r in points}
+        each = f" ({steps.pop()} steps each)" if len(steps) == 1 else ""
+        success_line(a.out / "success_vs_demos.png", series, tasks, "expert demonstrations per task", "Success against demonstrations" + each)
 
     summary = {
         "tasks": tasks,
