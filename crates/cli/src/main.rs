@@ -12,6 +12,7 @@ use clap::{Parser, Subcommand};
 mod cat;
 mod chunk_cmd;
 mod convert;
+mod forward_cmd;
 mod inspect;
 mod objective_cmd;
 mod serve_cmd;
@@ -69,6 +70,9 @@ enum Command {
     Validate(validate_cmd::Args),
     /// Evaluate the QuoVLA objective's pieces on given tensors (the trainer's own functions).
     Objective(objective_cmd::Args),
+    /// Run a model (preset or config, optional π0.5 weights) over given tensors: prefix,
+    /// velocity, sampled actions.
+    Forward(forward_cmd::Args),
     /// Train a QuoVLA policy on a chunk dataset (`--resume` continues bit for bit).
     Train(train_cmd::TrainArgs),
     /// Sample an un-normalized action chunk for a dataset frame from a checkpoint.
@@ -93,6 +97,7 @@ fn main() -> ExitCode {
         Command::Chunk(args) => chunk_cmd::run(&args),
         Command::Validate(args) => validate_cmd::run(&args),
         Command::Objective(args) => objective_cmd::run(&args),
+        Command::Forward(args) => forward_cmd::run(&args),
         Command::Train(args) => train_cmd::run_train(&args),
         Command::Sample(args) => train_cmd::run_sample(&args),
         Command::Serve(args) => serve_cmd::run(&args),

@@ -36,9 +36,37 @@ pub struct Args {
     /// λ2 (second differences in C(v)).
     #[arg(long, default_value_t = 1.0)]
     pub lambda2: f64,
+    /// The ε of N(v) = (v − mean_t) / (std_t + ε).
+    #[arg(long = "std-eps", default_value_t = quovla_model::config::DEFAULT_STD_EPS)]
+    pub std_eps: f64,
     /// Print one JSON object (the default prints the same numbers as text).
     #[arg(long)]
     pub json: bool,
+}
+
+/// Writes `tensors` to `path` beside it and renames, so a failure leaves no half file.
+pub fn save_safetensors_atomically(
+    tensors: &HashMap<String, candle_core::Tensor>,
+    path: &std::path::Path,
+) -> anyhow::Result<()> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let written = candle_core::safetensors::save(tensors, &tmp)
+        .with_context(|| format!("writing {}", tmp.display()))
+        .and_then(|()| {
+            std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+        });
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
 }
 
 /// Runs `quovla objective`.
@@ -52,30 +80,16 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         g_min: args.g_min,
         lambda1: args.lambda1,
         lambda2: args.lambda2,
+        std_eps: args.std_eps,
     };
     let (pieces, h_hat, grad) =
         evaluate_pieces(&tensors, &options).with_context(|| format!("{}", args.input.display()))?;
-    // Written beside the target and renamed, so a failure leaves no half file.
-    let dir = args
-        .output
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(std::path::Path::new("."));
-    let name = args
-        .output
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
     let out: HashMap<String, candle_core::Tensor> = [
         ("h_hat".to_string(), h_hat),
         ("grad_h_att".to_string(), grad),
     ]
     .into();
-    candle_core::safetensors::save(&out, &tmp)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &args.output)
-        .with_context(|| format!("writing {}", args.output.display()))?;
+    save_safetensors_atomically(&out, &args.output)?;
     let mut stdout = std::io::stdout().lock();
     if args.json {
         serde_json::to_writer(&mut stdout, &pieces)?;

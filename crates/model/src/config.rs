@@ -55,11 +55,41 @@ pub enum Ste {
     Standard,
 }
 
+/// Where the quotient block sits on a per-layer action expert (DESIGN §15 "The quotient
+/// route").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QuotientRoute {
+    /// The block (one set of weights) over each VLM layer's input `x_ℓ`; expert layer `ℓ`
+    /// attends to the keys/values VLM layer `ℓ`'s own norm and projections make of it.
+    #[default]
+    PerLayer,
+    /// The block over the final prefix `H`; expert layer `ℓ` attends to keys/values of its
+    /// own projections `quovla.expert_prefix.layers.ℓ` (initialized from VLM layer `ℓ`'s).
+    Final,
+}
+
+/// What the raw route does in training (DESIGN §15 "Two routes trained").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RawRoute {
+    /// The raw route has its own flow-matching loss `L_r = ‖G(x_τ, τ | H) − u‖²` through
+    /// the shared expert, and enters the hinge under stop-gradient: `L = L_q + L_r +
+    /// λ_tc·L_tc` (the paper's "train both quantized and non-quantized action routes").
+    #[default]
+    Trained,
+    /// The raw route is only the hinge's stop-gradient reference: `L = L_q + λ_tc·L_tc`.
+    Reference,
+}
+
 /// The quotient block between the VLM prefix and the action expert.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct QuotientConfig {
     /// `false`: no block at all, `H̃ = H` and the raw branch is off (Table 5's "w/o quant").
     pub enabled: bool,
+    /// Which prefix states the block quantizes.
+    #[serde(default)]
+    pub route: QuotientRoute,
     /// `L_q`, the number of blocks (the quantizer sits in every block).
     pub layers: usize,
     /// Attention heads of the block's MHA.
@@ -95,11 +125,14 @@ pub struct ObjectiveConfig {
     /// ∝ 1/(std + ε)) measures noise; a larger ε (0.1 in normalized action units) leaves
     /// such dims near 0. DESIGN §11 "The `tiny` demo".
     pub std_eps: f64,
+    /// Whether the raw route also trains (its own `L_r`) or is only the hinge's reference.
+    pub raw_route: RawRoute,
 }
 
 impl Default for ObjectiveConfig {
     fn default() -> Self {
         ObjectiveConfig {
+            raw_route: RawRoute::default(),
             dual_branch: true,
             lambda_tc: 0.3,
             lambda1: 1.0,
@@ -194,6 +227,7 @@ impl ModelConfig {
             },
             quotient: QuotientConfig {
                 enabled: true,
+                route: QuotientRoute::PerLayer,
                 layers: 1,
                 heads: 8,
                 mlp: 1024,
@@ -244,6 +278,7 @@ impl ModelConfig {
             },
             quotient: QuotientConfig {
                 enabled: true,
+                route: QuotientRoute::PerLayer,
                 layers: 1,
                 heads: 8,
                 mlp: 8192,
@@ -300,8 +335,20 @@ impl ModelConfig {
                 ));
             }
         }
-        if self.expert.kv_heads * self.expert.head_dim != self.vlm.kv_heads * self.vlm.head_dim {
-            return Err("expert kv_heads·head_dim must equal the VLM's (the expert's prefix projections start from the VLM's)".into());
+        // π0.5's expert layer ℓ attends to VLM layer ℓ's keys and values beside its own.
+        if self.expert.layers != self.vlm.layers
+            || self.expert.kv_heads != self.vlm.kv_heads
+            || self.expert.head_dim != self.vlm.head_dim
+        {
+            return Err(format!(
+                "the expert's layers, kv_heads and head_dim ({}, {}, {}) must equal the VLM's ({}, {}, {}): each expert layer attends to its VLM layer's keys and values",
+                self.expert.layers,
+                self.expert.kv_heads,
+                self.expert.head_dim,
+                self.vlm.layers,
+                self.vlm.kv_heads,
+                self.vlm.head_dim
+            ));
         }
         let q = &self.quotient;
         if q.enabled {
@@ -377,22 +424,25 @@ impl ModelConfig {
 
         let e = &self.expert;
         let ex = "paligemma_with_expert.gemma_expert.model";
+        let final_route = self.quotient.enabled && self.quotient.route == QuotientRoute::Final;
         for i in 0..e.layers {
             gemma_layer(&mut s, &format!("{ex}.layers.{i}"), e, Some(e.width));
-            // The expert's own projections of the prefix it is given (DESIGN §6).
-            let kv = e.kv_heads * e.head_dim;
-            s.linear(
-                &format!("quovla.expert_prefix.layers.{i}.k_proj"),
-                self.vlm.width,
-                kv,
-                false,
-            );
-            s.linear(
-                &format!("quovla.expert_prefix.layers.{i}.v_proj"),
-                self.vlm.width,
-                kv,
-                false,
-            );
+            if final_route {
+                // The expert's own projections of H̃ (DESIGN §15).
+                let kv = e.kv_heads * e.head_dim;
+                s.linear(
+                    &format!("quovla.expert_prefix.layers.{i}.k_proj"),
+                    self.vlm.width,
+                    kv,
+                    false,
+                );
+                s.linear(
+                    &format!("quovla.expert_prefix.layers.{i}.v_proj"),
+                    self.vlm.width,
+                    kv,
+                    false,
+                );
+            }
         }
         s.linear(&format!("{ex}.norm.dense"), e.width, 3 * e.width, true);
         s.set_init(&format!("{ex}.norm.dense.weight"), Init::Zeros);
@@ -422,6 +472,10 @@ impl ModelConfig {
                 s.linear(&format!("{p}.mlp.fc1"), d, q.mlp, true);
                 s.linear(&format!("{p}.mlp.fc2"), q.mlp, d, true);
                 s.layer_norm(&format!("{p}.ln_mlp"), d);
+                // Residual branches start at zero (DESIGN §15): a fresh block is
+                // LN(Q_b(LN(x))), the least a quantizer between two norms can change.
+                s.set_init(&format!("{p}.attn.out_proj.weight"), Init::Zeros);
+                s.set_init(&format!("{p}.mlp.fc2.weight"), Init::Zeros);
             }
             if q.ste == Ste::Gated {
                 s.add(
@@ -608,7 +662,10 @@ mod tests {
         assert_eq!(c.expert, 311_427_072); // 18 × (attention 4 718 592 + MLP 12 582 912)
                                            // Two adaRMS dense layers per expert layer plus the final norm's: 1024 → 3·1024.
         assert_eq!(c.expert_adarms, 37 * (1024 * 3072 + 3072));
-        assert_eq!(c.expert_prefix, 18 * 2 * 2048 * 256);
+        assert_eq!(c.expert_prefix, 0, "the default per-layer route has none");
+        let mut f = ModelConfig::pi05();
+        f.quotient.route = QuotientRoute::Final;
+        assert_eq!(f.param_count().expert_prefix, 18 * 2 * 2048 * 256);
         assert_eq!(
             c.action_heads,
             (32 * 1024 + 1024) + (1024 * 32 + 32) + 2 * (1024 * 1024 + 1024)

@@ -13,6 +13,7 @@ pub mod rng;
 pub use rng::Rng;
 pub mod config;
 pub mod error;
+pub mod forward;
 pub mod fused;
 pub mod fused_gemm;
 pub mod model;
@@ -24,8 +25,11 @@ pub mod threads;
 pub mod tokenizer;
 pub mod weights;
 
-pub use config::{ModelConfig, ObjectiveConfig, QuotientConfig, Ste};
+pub use config::{ModelConfig, ObjectiveConfig, QuotientConfig, QuotientRoute, RawRoute, Ste};
 pub use error::{ModelError, Result};
-pub use model::{FlowNoise, Prefix, PrefixInput, QuoVla, StepMetrics, StepOutput, TrainInput};
+pub use model::{
+    euler_integrate, ExpertContext, FlowNoise, Prefix, PrefixInput, QuoVla, StepMetrics,
+    StepOutput, TrainInput,
+};
 pub use params::Params;
 pub use tokenizer::{PromptFormat, Tokenizer, Tokens};

@@ -4,7 +4,7 @@
 use candle_core::{DType, Device, Tensor, D};
 use serde::Serialize;
 
-use crate::config::{GemmaConfig, ModelConfig, ObjectiveConfig};
+use crate::config::{GemmaConfig, ModelConfig, ObjectiveConfig, QuotientRoute, RawRoute};
 use crate::error::{ModelError, Result};
 use crate::objective::{self, ObjectiveMetrics};
 use crate::ops;
@@ -36,6 +36,12 @@ pub struct PrefixInput {
 pub struct Prefix {
     /// `H`, the final-layer hidden states after Gemma's final norm, `[B, M, d]`.
     pub hidden: Tensor,
+    /// `x_ℓ`, the residual stream entering each VLM layer `ℓ`, `[B, M, d]` (layer 0's is the
+    /// embeddings): what the `per_layer` quotient route quantizes.
+    pub layer_inputs: Vec<Tensor>,
+    /// Per VLM layer, the prefix's keys (with RoPE) and values, `[B, kv_heads, M, head_dim]`:
+    /// what π0.5's action expert layer `ℓ` attends to (openpi's KV cache).
+    pub kv: Vec<(Tensor, Tensor)>,
     /// Per sample, per prefix token: real (not padding, not a missing image).
     pub valid: Vec<Vec<bool>>,
     /// Per sample, the RoPE position of each prefix token (`cumsum(valid) − 1`).
@@ -80,14 +86,41 @@ impl Prefix {
     }
 }
 
-/// The expert's view of one prefix: per layer, the keys (with RoPE) and values projected
-/// from it by that layer's own projections.
+/// The expert's view of one prefix: per expert layer, the prefix keys (with RoPE) and values
+/// it attends to beside its own.
 #[derive(Debug, Clone)]
 pub struct ExpertContext {
     kv: Vec<(Tensor, Tensor)>,
     mask: Tensor,
     action_positions: Vec<Vec<i64>>,
     state_cond: Option<Tensor>,
+}
+
+impl ExpertContext {
+    /// The same context cut from the graph (the stop-gradient reference's view).
+    pub fn detached(&self) -> ExpertContext {
+        ExpertContext {
+            kv: self
+                .kv
+                .iter()
+                .map(|(k, v)| (k.detach(), v.detach()))
+                .collect(),
+            mask: self.mask.clone(),
+            action_positions: self.action_positions.clone(),
+            state_cond: self.state_cond.as_ref().map(Tensor::detach),
+        }
+    }
+}
+
+/// What the VLM's decoder computed: `H` and, per layer, its input and the prefix keys/values.
+#[derive(Debug, Clone)]
+pub struct DecoderOutput {
+    /// The final norm's output, `[B, L, d]`.
+    pub hidden: Tensor,
+    /// The residual stream entering each layer.
+    pub layer_inputs: Vec<Tensor>,
+    /// Each layer's keys (with RoPE) and values.
+    pub kv: Vec<(Tensor, Tensor)>,
 }
 
 /// A training batch as the model consumes it.
@@ -127,8 +160,12 @@ pub struct StepOutput {
 pub struct Branches {
     /// `v_q = G(x_τ, τ | H̃)`, on the graph, `[B, T, D]`.
     pub v_q: Tensor,
-    /// `v_r = sg[G(x_τ, τ | H)]`, detached (absent when the raw branch is off).
+    /// `v_r = sg[G(x_τ, τ | H)]`, detached (absent when the raw branch is off): what the
+    /// hinge compares against.
     pub v_r: Option<Tensor>,
+    /// `G(x_τ, τ | H)` on the graph, for the raw route's own flow-matching loss `L_r`
+    /// (present with [`RawRoute::Trained`] only).
+    pub v_r_trained: Option<Tensor>,
     /// The flow-matching target `u = ε − a`.
     pub u: Tensor,
     /// What the quotient block measured.
@@ -369,13 +406,20 @@ impl QuoVla {
             .collect();
         let prefix = Prefix {
             hidden: Tensor::zeros(1, DType::F32, &self.device)?,
+            layer_inputs: Vec::new(),
+            kv: Vec::new(),
             valid,
             positions,
             state_cond,
         };
         let mask = prefix.key_mask(0, &self.device)?;
-        let hidden = self.vlm_decoder(&x, &prefix.positions, &mask)?;
-        Ok(Prefix { hidden, ..prefix })
+        let out = self.vlm_decoder_layers(&x, &prefix.positions, &mask)?;
+        Ok(Prefix {
+            hidden: out.hidden,
+            layer_inputs: out.layer_inputs,
+            kv: out.kv,
+            ..prefix
+        })
     }
 
     /// The VLM's Gemma decoder alone: every layer over `x [B, L, d]` (the embeddings as they
@@ -385,39 +429,53 @@ impl QuoVla {
     /// then the final RMSNorm: `[B, L, d]`. [`QuoVla::prefix`] is this with its bidirectional
     /// mask over real tokens; a causal mask gives Hugging Face's `GemmaModel` hidden states.
     pub fn vlm_decoder(&self, x: &Tensor, positions: &[Vec<i64>], mask: &Tensor) -> Result<Tensor> {
+        Ok(self.vlm_decoder_layers(x, positions, mask)?.hidden)
+    }
+
+    /// [`QuoVla::vlm_decoder`] with what each layer saw: its input and its keys/values.
+    pub fn vlm_decoder_layers(
+        &self,
+        x: &Tensor,
+        positions: &[Vec<i64>],
+        mask: &Tensor,
+    ) -> Result<DecoderOutput> {
         let g = &self.config.vlm;
         let (cos, sin) =
             ops::rope_tables(positions, g.head_dim, self.config.rope_theta, &self.device)?;
         let mut x = x.clone();
+        let mut layer_inputs = Vec::with_capacity(g.layers);
+        let mut kv = Vec::with_capacity(g.layers);
         for i in 0..g.layers {
-            x = self.vlm_layer(&x, &format!("{LM}.layers.{i}"), g, &cos, &sin, mask)?;
+            let (next, k, v) =
+                self.vlm_layer(&x, &format!("{LM}.layers.{i}"), g, &cos, &sin, mask)?;
+            layer_inputs.push(x);
+            kv.push((k, v));
+            x = next;
         }
-        Ok(ops::gemma_rms_norm(
+        let hidden = ops::gemma_rms_norm(
             &x,
             self.p(&format!("{LM}.norm.weight"))?,
             self.config.rms_eps,
-        )?)
+        )?;
+        Ok(DecoderOutput {
+            hidden,
+            layer_inputs,
+            kv,
+        })
     }
 
-    fn vlm_layer(
+    /// VLM layer `l`'s input norm and key/value projections of `x`: `(normed x, keys with
+    /// RoPE, values)`.
+    fn vlm_layer_kv(
         &self,
         x: &Tensor,
         l: &str,
         g: &GemmaConfig,
         cos: &Tensor,
         sin: &Tensor,
-        mask: &Tensor,
-    ) -> Result<Tensor> {
+    ) -> Result<(Tensor, Tensor, Tensor)> {
         let eps = self.config.rms_eps;
         let h = ops::gemma_rms_norm(x, self.p(&format!("{l}.input_layernorm.weight"))?, eps)?;
-        let q = ops::apply_rope(
-            &ops::split_heads(
-                &self.lin(&h, &format!("{l}.self_attn.q_proj"), false)?,
-                g.heads,
-            )?,
-            cos,
-            sin,
-        )?;
         let k = ops::apply_rope(
             &ops::split_heads(
                 &self.lin(&h, &format!("{l}.self_attn.k_proj"), false)?,
@@ -430,6 +488,29 @@ impl QuoVla {
             &self.lin(&h, &format!("{l}.self_attn.v_proj"), false)?,
             g.kv_heads,
         )?;
+        Ok((h, k, v))
+    }
+
+    /// One VLM layer: `(output, keys with RoPE, values)`.
+    fn vlm_layer(
+        &self,
+        x: &Tensor,
+        l: &str,
+        g: &GemmaConfig,
+        cos: &Tensor,
+        sin: &Tensor,
+        mask: &Tensor,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let eps = self.config.rms_eps;
+        let (h, k, v) = self.vlm_layer_kv(x, l, g, cos, sin)?;
+        let q = ops::apply_rope(
+            &ops::split_heads(
+                &self.lin(&h, &format!("{l}.self_attn.q_proj"), false)?,
+                g.heads,
+            )?,
+            cos,
+            sin,
+        )?;
         let a = ops::attention(&q, &k, &v, Some(mask))?;
         let x = (x + self.lin(&a, &format!("{l}.self_attn.o_proj"), false)?)?;
         let h = ops::gemma_rms_norm(
@@ -437,7 +518,7 @@ impl QuoVla {
             self.p(&format!("{l}.post_attention_layernorm.weight"))?,
             eps,
         )?;
-        Ok((&x + self.geglu(&h, l)?)?)
+        Ok(((&x + self.geglu(&h, l)?)?, k, v))
     }
 
     fn geglu(&self, h: &Tensor, l: &str) -> Result<Tensor> {
@@ -449,18 +530,14 @@ impl QuoVla {
         self.lin(&hidden, &format!("{l}.mlp.down_proj"), false)
     }
 
-    /// The quotient block over `H`: `(H̃, stats)`. With the block disabled, `H̃ = H`.
-    pub fn quotient(&self, prefix: &Prefix) -> Result<(Tensor, QuotientStats)> {
-        let q = &self.config.quotient;
-        if !q.enabled {
-            return Ok((prefix.hidden.clone(), QuotientStats::default()));
-        }
+    /// The quotient block over one `[B, M, d]` prefix sequence: `(H̃, stats)`.
+    fn quotient_block(&self, prefix: &Prefix, hidden: &Tensor) -> Result<(Tensor, QuotientStats)> {
         let mask = prefix.key_mask(0, &self.device)?;
         let valid = prefix.valid_column(&self.device)?;
         quotient::quotient_block(
             &self.params,
-            q,
-            &prefix.hidden,
+            &self.config.quotient,
+            hidden,
             &mask,
             &valid,
             self.config.ln_eps,
@@ -476,10 +553,32 @@ impl QuoVla {
         Ok(ops::scalar(&g.reshape(())?)?)
     }
 
-    /// Projects a prefix (`H̃` or `H`, `[B, M, d]`) into every expert layer's keys and
-    /// values. Computed once per prefix and reused for all denoising steps.
-    pub fn expert_context(&self, hidden: &Tensor, prefix: &Prefix) -> Result<ExpertContext> {
+    /// The raw route's view of the prefix, π0.5's: expert layer `ℓ` attends to VLM layer
+    /// `ℓ`'s own keys and values (openpi's KV cache). Computed once per prefix and reused
+    /// for all denoising steps.
+    pub fn raw_context(&self, prefix: &Prefix) -> Result<ExpertContext> {
+        if prefix.kv.len() != self.config.expert.layers {
+            return Err(ModelError::Input(format!(
+                "the prefix holds {} layers of keys/values, the expert has {} layers",
+                prefix.kv.len(),
+                self.config.expert.layers
+            )));
+        }
+        self.context_from(prefix.kv.clone(), prefix)
+    }
+
+    /// The quantized route's view of the prefix (DESIGN §15 "The quotient route"): with the
+    /// block off, the raw route's; `per_layer`, the block (one set of weights) over each VLM
+    /// layer's input `x_ℓ`, then that VLM layer's own input norm and key/value projections;
+    /// `final`, the block over `H` and the expert's own per-layer projections
+    /// (`quovla.expert_prefix.*`).
+    pub fn quantized_context(&self, prefix: &Prefix) -> Result<(ExpertContext, QuotientStats)> {
+        let q = &self.config.quotient;
+        if !q.enabled {
+            return Ok((self.raw_context(prefix)?, QuotientStats::default()));
+        }
         let e = &self.config.expert;
+        let g = &self.config.vlm;
         let (cos, sin) = ops::rope_tables(
             &prefix.positions,
             e.head_dim,
@@ -487,19 +586,52 @@ impl QuoVla {
             &self.device,
         )?;
         let mut kv = Vec::with_capacity(e.layers);
-        for i in 0..e.layers {
-            let p = format!("quovla.expert_prefix.layers.{i}");
-            let k = ops::split_heads(
-                &self.lin(hidden, &format!("{p}.k_proj"), false)?,
-                e.kv_heads,
-            )?;
-            let k = ops::apply_rope(&k, &cos, &sin)?;
-            let v = ops::split_heads(
-                &self.lin(hidden, &format!("{p}.v_proj"), false)?,
-                e.kv_heads,
-            )?;
-            kv.push((k, v));
+        let mut error = 0f32;
+        match q.route {
+            QuotientRoute::PerLayer => {
+                if prefix.layer_inputs.len() != e.layers {
+                    return Err(ModelError::Input(format!(
+                        "the prefix holds {} layer inputs, the expert has {} layers",
+                        prefix.layer_inputs.len(),
+                        e.layers
+                    )));
+                }
+                for (i, x) in prefix.layer_inputs.iter().enumerate() {
+                    let (x_tilde, stats) = self.quotient_block(prefix, x)?;
+                    error += stats.relative_error;
+                    let (_, k, v) =
+                        self.vlm_layer_kv(&x_tilde, &format!("{LM}.layers.{i}"), g, &cos, &sin)?;
+                    kv.push((k, v));
+                }
+                error /= e.layers.max(1) as f32;
+            }
+            QuotientRoute::Final => {
+                let (h_tilde, stats) = self.quotient_block(prefix, &prefix.hidden)?;
+                error = stats.relative_error;
+                for i in 0..e.layers {
+                    let p = format!("quovla.expert_prefix.layers.{i}");
+                    let k = ops::split_heads(
+                        &self.lin(&h_tilde, &format!("{p}.k_proj"), false)?,
+                        e.kv_heads,
+                    )?;
+                    let k = ops::apply_rope(&k, &cos, &sin)?;
+                    let v = ops::split_heads(
+                        &self.lin(&h_tilde, &format!("{p}.v_proj"), false)?,
+                        e.kv_heads,
+                    )?;
+                    kv.push((k, v));
+                }
+            }
         }
+        Ok((
+            self.context_from(kv, prefix)?,
+            QuotientStats {
+                relative_error: error,
+            },
+        ))
+    }
+
+    fn context_from(&self, kv: Vec<(Tensor, Tensor)>, prefix: &Prefix) -> Result<ExpertContext> {
         let t = self.config.horizon;
         let action_positions = prefix
             .lengths()
@@ -593,8 +725,11 @@ impl QuoVla {
         self.lin(&y, "action_out_proj", true)
     }
 
-    /// The training objective for one batch (DESIGN §6): `v_q` from `H̃` on the graph, `v_r`
-    /// from `sg(H)` detached, flow matching plus the relative temporal-complexity hinge.
+    /// The training objective for one batch (DESIGN §6, §15): `v_q` through the quantized
+    /// route on the graph; with the dual branch, `v_r` through the raw route — its own
+    /// flow-matching loss `L_r` on the graph ([`RawRoute::Trained`]) and, detached, the
+    /// hinge's reference: `L = L_q + L_r + λ_tc·L_tc` (`L_r` absent for
+    /// [`RawRoute::Reference`]).
     pub fn loss(
         &self,
         input: &TrainInput,
@@ -613,22 +748,31 @@ impl QuoVla {
             )));
         }
         let raw_branch = self.config.quotient.enabled && objective.dual_branch;
-        let br = self.branches(input, flow, raw_branch)?;
+        let br = self.branches_for(input, flow, raw_branch, objective.raw_route)?;
         let real = input.real_action_dims;
         let v_r_real = br
             .v_r
             .as_ref()
             .map(|v| objective::real_dims(v, real))
             .transpose()?;
-        let out = objective::objective(
+        let u_real = objective::real_dims(&br.u, real)?;
+        let mut out = objective::objective(
             &objective::real_dims(&br.v_q, real)?,
             v_r_real.as_ref(),
-            &objective::real_dims(&br.u, real)?,
+            &u_real,
             &ObjectiveConfig {
                 dual_branch: raw_branch,
                 ..objective.clone()
             },
         )?;
+        if let Some(v) = &br.v_r_trained {
+            let l_r = (objective::real_dims(v, real)? - &u_real)?
+                .sqr()?
+                .mean_all()?;
+            out.metrics.l_r = Some(ops::scalar(&l_r)?);
+            out.loss = (out.loss + l_r)?;
+            out.metrics.loss = ops::scalar(&out.loss)?;
+        }
         Ok(StepOutput {
             loss: out.loss,
             metrics: StepMetrics {
@@ -639,12 +783,24 @@ impl QuoVla {
         })
     }
 
-    /// Both branches' velocities for a batch (what [`QuoVla::loss`] feeds the objective).
+    /// Both branches' velocities for a batch with the raw route as a stop-gradient reference
+    /// only ([`RawRoute::Reference`]).
     pub fn branches(
         &self,
         input: &TrainInput,
         flow: &FlowNoise,
         raw_branch: bool,
+    ) -> Result<Branches> {
+        self.branches_for(input, flow, raw_branch, RawRoute::Reference)
+    }
+
+    /// Both branches' velocities for a batch (what [`QuoVla::loss`] feeds the objective).
+    pub fn branches_for(
+        &self,
+        input: &TrainInput,
+        flow: &FlowNoise,
+        raw_branch: bool,
+        raw_route: RawRoute,
     ) -> Result<Branches> {
         let a = &input.actions;
         let b = a.dim(0)?;
@@ -652,20 +808,32 @@ impl QuoVla {
         let x_t = (flow.noise.broadcast_mul(&tau)? + a.broadcast_mul(&(tau.neg()? + 1.0)?)?)?;
         let u = (&flow.noise - a)?;
         let prefix = self.prefix(&input.prefix)?;
-        let (h_tilde, quotient) = self.quotient(&prefix)?;
-        let ctx_q = self.expert_context(&h_tilde, &prefix)?;
+        let (ctx_q, quotient) = self.quantized_context(&prefix)?;
         let v_q = self.velocity(&ctx_q, &x_t, &flow.tau)?;
-        let v_r = if raw_branch {
-            // sg[G(x_τ, τ | H)]: the prefix detached on the way in and the output on the way
-            // out, so neither the VLM nor the expert receives gradient through this branch.
-            let ctx_r = self.expert_context(&prefix.hidden.detach(), &prefix)?;
-            Some(self.velocity(&ctx_r, &x_t, &flow.tau)?.detach())
+        let (v_r, v_r_trained) = if raw_branch {
+            let ctx_r = self.raw_context(&prefix)?;
+            match raw_route {
+                RawRoute::Trained => {
+                    // One pass on the graph serves both: L_r trains through it, and its
+                    // detached copy is the hinge's sg[v_r].
+                    let v = self.velocity(&ctx_r, &x_t, &flow.tau)?;
+                    (Some(v.detach()), Some(v))
+                }
+                RawRoute::Reference => {
+                    // sg[G(x_τ, τ | H)]: the prefix detached on the way in and the output on
+                    // the way out, so neither the VLM nor the expert receives gradient
+                    // through this branch.
+                    let v = self.velocity(&ctx_r.detached(), &x_t, &flow.tau)?;
+                    (Some(v.detach()), None)
+                }
+            }
         } else {
-            None
+            (None, None)
         };
         Ok(Branches {
             v_q,
             v_r,
+            v_r_trained,
             u,
             quotient,
         })
@@ -681,16 +849,29 @@ impl QuoVla {
         steps: usize,
     ) -> Result<Tensor> {
         let prefix = self.prefix(input)?;
-        let (h_tilde, _) = self.quotient(&prefix)?;
-        let ctx = self.expert_context(&h_tilde.detach(), &prefix)?;
+        let (ctx, _) = self.quantized_context(&prefix)?;
+        let ctx = ctx.detached();
         let b = noise.dim(0)?;
-        let dt = -1.0 / steps.max(1) as f64;
-        let mut x = noise.clone();
-        for s in 0..steps.max(1) {
-            let tau = 1.0 + s as f64 * dt;
-            let v = self.velocity(&ctx, &x, &vec![tau as f32; b])?.detach();
-            x = (x + (v * dt)?)?.detach();
-        }
-        Ok(x)
+        euler_integrate(noise, steps, |x, tau| {
+            Ok(self.velocity(&ctx, x, &vec![tau; b])?.detach())
+        })
     }
+}
+
+/// openpi's sampler: `steps` Euler steps of `dx/dτ = v(x, τ)` from `x = noise` at τ = 1 to
+/// τ = 0, `dt = −1/steps`, `τ_s = 1 + s·dt` (the same f32 values openpi computes).
+pub fn euler_integrate(
+    noise: &Tensor,
+    steps: usize,
+    mut velocity: impl FnMut(&Tensor, f32) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let steps = steps.max(1);
+    let dt = -1.0 / steps as f64;
+    let mut x = noise.clone();
+    for s in 0..steps {
+        let tau = 1.0 + s as f64 * dt;
+        let v = velocity(&x, tau as f32)?;
+        x = (x + (v * dt)?)?.detach();
+    }
+    Ok(x)
 }

@@ -56,6 +56,8 @@ pub struct ObjectiveMetrics {
     pub l_q: f32,
     /// `L_tc`, the batch mean of the hinge (0 without a raw branch).
     pub l_tc: f32,
+    /// `L_r`, the raw route's own flow-matching loss (`None` unless the raw route trains).
+    pub l_r: Option<f32>,
     /// Batch mean of `C(N(v_q))`.
     pub c_q: f32,
     /// Batch mean of `C(N(v_r))` (`None` without a raw branch).
@@ -192,6 +194,7 @@ mod tests {
             lambda1: 1.0,
             lambda2: 0.5,
             std_eps: crate::config::DEFAULT_STD_EPS,
+            ..Default::default()
         };
         let out = objective(&tq, Some(&tr), &tu, &cfg).unwrap();
         let rows = |v: &[f32], s: usize| -> Vec<Vec<f64>> {
@@ -312,6 +315,8 @@ pub struct PiecesOptions {
     pub lambda1: f64,
     /// λ2.
     pub lambda2: f64,
+    /// The ε of `N(v)`.
+    pub std_eps: f64,
 }
 
 impl Default for PiecesOptions {
@@ -322,6 +327,7 @@ impl Default for PiecesOptions {
             g_min: 0.1,
             lambda1: 1.0,
             lambda2: 1.0,
+            std_eps: crate::config::DEFAULT_STD_EPS,
         }
     }
 }
@@ -381,6 +387,7 @@ pub fn evaluate_pieces(
     }
     let config = crate::config::QuotientConfig {
         enabled: true,
+        route: crate::config::QuotientRoute::PerLayer,
         layers: 1,
         heads: 1,
         mlp: 1,
@@ -402,7 +409,8 @@ pub fn evaluate_pieces(
         lambda_tc: 1.0,
         lambda1: options.lambda1,
         lambda2: options.lambda2,
-        std_eps: crate::config::DEFAULT_STD_EPS,
+        std_eps: options.std_eps,
+        ..Default::default()
     };
     let out = objective(&v_q, Some(&v_r), &u, &cfg)?;
     let pieces = Pieces {

@@ -5,7 +5,8 @@
 //! f32, bf16 and f16 tensors are converted to f32. Every tensor in the files must map to a
 //! parameter of the model with the right shape; whatever the layout does not hold is
 //! initialized fresh (the quotient block always, the action expert for PaliGemma), and the
-//! expert's prefix projections start from the same layer's VLM key/value projections.
+//! `final` quotient route's expert prefix projections start from the same layer's VLM
+//! key/value projections.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
@@ -235,14 +236,14 @@ pub fn load_pretrained(model: &QuoVla, folder: &Path) -> Result<LoadReport> {
         report.fresh.push(name.to_string());
     }
     report.loaded = set.len();
-    // The expert's projections of the prefix start as the same layer's VLM k/v projections
-    // (DESIGN §6), so a pretrained expert first sees the prefix the way the VLM's own layer did.
+    // The `final` quotient route's expert projections of H̃ start as the same layer's VLM k/v
+    // projections (DESIGN §15); the default per-layer route has none.
     let vlm_layers = model.config().vlm.layers;
     for i in 0..model.config().expert.layers.min(vlm_layers) {
         for proj in ["k_proj", "v_proj"] {
             let src = format!("paligemma_with_expert.paligemma.model.language_model.layers.{i}.self_attn.{proj}.weight");
             let dst = format!("quovla.expert_prefix.layers.{i}.{proj}.weight");
-            if set.contains_key(&src) {
+            if set.contains_key(&src) && params.contains(&dst) {
                 let value = params.get(&src)?.detach();
                 params.set(&dst, &value, &src)?;
                 report.copied_from_vlm += 1;

@@ -233,6 +233,7 @@ fn configs() -> Vec<ModelConfig> {
     };
     gqa.expert.kv_heads = 2;
     gqa.expert.head_dim = 32;
+    gqa.expert.layers = 3;
     vec![tiny, gqa]
 }
 

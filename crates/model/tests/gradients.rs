@@ -378,7 +378,7 @@ fn zeroed_action_padding_makes_the_velocity_blind_to_the_padded_noise() {
         let (input, flow) = batch(&model, 2, 12);
         let d = Device::Cpu;
         let prefix = model.prefix(&input.prefix).unwrap();
-        let ctx = model.expert_context(&prefix.hidden, &prefix).unwrap();
+        let ctx = model.raw_context(&prefix).unwrap();
         let x_t =
             Tensor::from_vec(Rng::new(3).normal_vec(2 * 50 * 32, 1.0), (2, 50, 32), &d).unwrap();
         // Other values in dims 7..32 only: what padding carries.

@@ -57,6 +57,31 @@ fn save(dir: &Path, file: &str, t: &HashMap<String, Tensor>) {
     candle_core::safetensors::save(t, dir.join(file)).unwrap();
 }
 
+/// `tiny` with the `final` quotient route, the one with expert prefix projections.
+fn final_route() -> ModelConfig {
+    let mut c = ModelConfig::tiny();
+    c.quotient.route = quovla_model::QuotientRoute::Final;
+    c
+}
+
+#[test]
+fn the_default_route_has_no_prefix_projections_to_copy() {
+    let source = QuoVla::new(ModelConfig::tiny(), 1, &Device::Cpu).unwrap();
+    let dir = tmp("openpi-per-layer");
+    save(
+        &dir,
+        "model.safetensors",
+        &openpi_tensors(&source, DType::F32),
+    );
+    let target = QuoVla::new(ModelConfig::tiny(), 2, &Device::Cpu).unwrap();
+    let report = load_pretrained(&target, &dir).unwrap();
+    assert_eq!(report.copied_from_vlm, 0);
+    assert!(report
+        .fresh
+        .iter()
+        .all(|n| n.starts_with("quovla.quotient.")));
+}
+
 #[test]
 fn openpi_and_lerobot_checkpoints_load_f32_and_bf16() {
     let source = QuoVla::new(ModelConfig::tiny(), 1, &Device::Cpu).unwrap();
@@ -70,7 +95,7 @@ fn openpi_and_lerobot_checkpoints_load_f32_and_bf16() {
                 .collect();
         }
         save(&dir, "model.safetensors", &t);
-        let target = QuoVla::new(ModelConfig::tiny(), 2, &Device::Cpu).unwrap();
+        let target = QuoVla::new(final_route(), 2, &Device::Cpu).unwrap();
         let report = load_pretrained(&target, &dir).unwrap();
         assert_eq!(
             report.ignored,
@@ -103,7 +128,7 @@ fn openpi_and_lerobot_checkpoints_load_f32_and_bf16() {
         }
         // The quotient block stays fresh (the target's own seed), the expert's prefix
         // projections start as the VLM's k/v projections of the same layer.
-        let fresh = QuoVla::new(ModelConfig::tiny(), 2, &Device::Cpu).unwrap();
+        let fresh = QuoVla::new(final_route(), 2, &Device::Cpu).unwrap();
         assert_same(&fresh, &target, "quovla.quotient.layers.0.mlp.fc1.weight");
         assert_eq!(
             values(
