@@ -8,10 +8,12 @@ OPENPI_VENV ?= .venv-openpi
 SERVE_SOAK ?= 2000
 # The MetaWorld closed loop's venv (sim/requirements.txt); `make sim` (sim/README.md).
 SIM_VENV ?= .venv-sim
+# LeRobot's PI05 on PyTorch (CPU), the reference of tests/pi05 (tests/pi05/requirements.txt).
+PI05_VENV ?= .venv-pi05
 PYTHON := $(VENV)/bin/python
 FIXTURES := fixtures
 
-.PHONY: all build test rust-test peer-test lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench sim sim-quick sim-test sim-venv
+.PHONY: all build test rust-test peer-test pi05-test pi05-venv lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench sim sim-quick sim-test sim-venv
 OUT ?= out
 QUOVLA := $${CARGO_TARGET_DIR:-target}/release/quovla
 
@@ -57,7 +59,7 @@ serve: build
 	$(QUOVLA) serve --checkpoint $(OUT)/demo-run
 
 ## Everything CI checks: formatting, lints, Rust tests, and the peer tests against Python readers/writers.
-test: lint rust-test peer-test sim-test
+test: lint rust-test peer-test pi05-test sim-test
 
 lint:
 	$(CARGO) fmt --all -- --check
@@ -84,6 +86,19 @@ peer-test: venv openpi-venv
 	$(CARGO) build -p quovla
 	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla QUOVLA_OPENPI_PYTHON=$(OPENPI_VENV)/bin/python \
 		QUOVLA_SERVE_SOAK=$(SERVE_SOAK) $(PYTHON) -m pytest -q tests/peer
+
+## quovla's model without the quotient block against LeRobot's PI05 (docs/pi05.md).
+pi05-test: pi05-venv
+	$(CARGO) build -p quovla
+	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla $(PI05_VENV)/bin/python -m pytest -q tests/pi05
+
+pi05-venv: $(PI05_VENV)/.installed
+
+$(PI05_VENV)/.installed: tests/pi05/requirements.txt
+	python3 -m venv $(PI05_VENV)
+	$(PI05_VENV)/bin/pip install --quiet --disable-pip-version-check -r tests/pi05/requirements.txt
+	$(PI05_VENV)/bin/pip install --quiet --disable-pip-version-check --no-deps lerobot==0.4.4
+	touch $@
 
 fixtures: venv
 	$(PYTHON) tools/gen_fixtures.py --out $(FIXTURES)

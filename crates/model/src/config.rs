@@ -489,6 +489,32 @@ impl ModelConfig {
         s.0
     }
 
+    /// Parameters the action loss cannot reach: with the expert reading each VLM layer's
+    /// keys/values (π0.5; the quotient off or on its `per_layer` route), the last VLM layer's
+    /// query, attention output and MLP and the final norm compute nothing the expert sees
+    /// (in openpi they serve only the language head). The trainer leaves them as loaded.
+    pub fn unreached_by_actions(&self) -> Vec<String> {
+        let final_route = self.quotient.enabled && self.quotient.route == QuotientRoute::Final;
+        if final_route || self.vlm.layers == 0 {
+            return Vec::new();
+        }
+        let lm = "paligemma_with_expert.paligemma.model.language_model";
+        let last = format!("{lm}.layers.{}", self.vlm.layers - 1);
+        let mut names: Vec<String> = [
+            "self_attn.q_proj.weight",
+            "self_attn.o_proj.weight",
+            "post_attention_layernorm.weight",
+            "mlp.gate_proj.weight",
+            "mlp.up_proj.weight",
+            "mlp.down_proj.weight",
+        ]
+        .iter()
+        .map(|p| format!("{last}.{p}"))
+        .collect();
+        names.push(format!("{lm}.norm.weight"));
+        names
+    }
+
     /// Parameter counts by part, computed from the shapes alone (nothing allocated).
     pub fn param_count(&self) -> ParamCount {
         let mut c = ParamCount::default();

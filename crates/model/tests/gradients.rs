@@ -6,7 +6,8 @@ use candle_core::{DType, Device, Tensor};
 use quovla_model::config::{Init, ModelConfig, Ste};
 use quovla_model::params::fresh;
 use quovla_model::{
-    FlowNoise, ObjectiveConfig, PrefixInput, PromptFormat, QuoVla, Rng, Tokenizer, TrainInput,
+    FlowNoise, ObjectiveConfig, PrefixInput, PromptFormat, QuoVla, RawRoute, Rng, Tokenizer,
+    TrainInput,
 };
 
 /// A batch with two cameras (the second camera missing for sample 1) and byte prompts.
@@ -105,8 +106,18 @@ fn assert_every_parameter_learns(model: &QuoVla, objective: &ObjectiveConfig) {
     let out = model.loss(&input, &flow, objective).unwrap();
     assert!(out.metrics.objective.loss.is_finite());
     let grads = out.loss.backward().unwrap();
+    let unreached = model.config().unreached_by_actions();
     let mut dead = Vec::new();
     for (name, var) in model.params().vars() {
+        if unreached.contains(&name) {
+            // π0.5's last VLM layer after its keys/values and the final norm: exactly these
+            // get nothing.
+            if let Some(g) = grads.get(var.as_tensor()) {
+                let v = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                assert!(v.iter().all(|&x| x == 0.0), "{name} is listed as unreached");
+            }
+            continue;
+        }
         match grads.get(var.as_tensor()) {
             None => dead.push(format!("{name}: no gradient")),
             Some(g) => {
@@ -182,10 +193,12 @@ fn the_raw_branch_is_a_constant_reference() {
     // of the same values, and so do all gradients: nothing flows through the raw branch.
     let cfg = ObjectiveConfig {
         lambda_tc: 5.0,
+        raw_route: RawRoute::Reference,
         ..Default::default()
     };
     let out = model.loss(&input, &flow, &cfg).unwrap();
     assert!(out.metrics.objective.c_r.is_some());
+    assert_eq!(out.metrics.objective.l_r, None);
     let constant = Tensor::from_vec(
         v_r.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
         v_r.dims(),
@@ -242,20 +255,22 @@ fn switches_do_what_table_5_says() {
     // Gated: g = g_min + (1 − g_min) σ(0) = 0.55 at α = 0, g_min = 0.1.
     let model = QuoVla::new(ModelConfig::tiny(), 1, &Device::Cpu).unwrap();
     assert!((model.gate_value().unwrap() - 0.55).abs() < 1e-6);
-    // No constraint: λ_tc = 0 gives L = L_q although the raw branch runs.
+    // No constraint: λ_tc = 0 leaves both routes' flow matching, L = L_q + L_r; with the
+    // raw route only a reference, L = L_q although the raw branch runs.
     let (input, flow) = batch(&model, 2, 1);
-    let m = model
-        .loss(
-            &input,
-            &flow,
-            &ObjectiveConfig {
-                lambda_tc: 0.0,
-                ..Default::default()
-            },
-        )
-        .unwrap()
-        .metrics;
+    let no_constraint = ObjectiveConfig {
+        lambda_tc: 0.0,
+        ..Default::default()
+    };
+    let m = model.loss(&input, &flow, &no_constraint).unwrap().metrics;
     assert!(m.objective.c_r.is_some());
+    let l_r = m.objective.l_r.expect("the raw route trains by default");
+    assert_eq!(m.objective.loss, m.objective.l_q + l_r);
+    let reference = ObjectiveConfig {
+        raw_route: RawRoute::Reference,
+        ..no_constraint.clone()
+    };
+    let m = model.loss(&input, &flow, &reference).unwrap().metrics;
     assert_eq!(m.objective.loss, m.objective.l_q);
     // Fewer bits quantize more coarsely.
     let mut errors = Vec::new();
@@ -398,4 +413,104 @@ fn zeroed_action_padding_makes_the_velocity_blind_to_the_padded_noise() {
     let mut c = ModelConfig::tiny();
     c.action_input_dims = Some(33);
     assert!(c.check().unwrap_err().contains("action_input_dims"));
+}
+
+#[test]
+fn the_trained_raw_route_adds_its_flow_loss_and_keeps_the_hinge_reference_constant() {
+    let model = perturbed(ModelConfig::tiny());
+    let (input, flow) = batch(&model, 2, 6);
+    let cfg = ObjectiveConfig {
+        lambda_tc: 5.0,
+        ..Default::default()
+    };
+    assert_eq!(cfg.raw_route, RawRoute::Trained);
+    let out = model.loss(&input, &flow, &cfg).unwrap();
+    let br = model
+        .branches_for(&input, &flow, true, RawRoute::Trained)
+        .unwrap();
+    let v_r_graph = br.v_r_trained.clone().unwrap();
+    assert!(v_r_graph.track_op(), "L_r trains through the raw route");
+    let v_r = br.v_r.clone().unwrap();
+    assert!(!v_r.track_op());
+    // By hand: the hinge against a plain tensor of v_r's values, plus L_r on the graph.
+    let constant = Tensor::from_vec(
+        v_r.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        v_r.dims(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let real = |t: &Tensor| t.narrow(2, 0, 7).unwrap();
+    let hinge = quovla_model::objective::objective(
+        &real(&br.v_q),
+        Some(&real(&constant)),
+        &real(&br.u),
+        &cfg,
+    )
+    .unwrap();
+    let l_r = (real(&v_r_graph) - real(&br.u))
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .mean_all()
+        .unwrap();
+    let manual = (hinge.loss + &l_r).unwrap();
+    assert_eq!(
+        out.metrics.objective.l_r,
+        Some(l_r.to_scalar::<f32>().unwrap())
+    );
+    assert_eq!(
+        out.metrics.objective.loss,
+        manual.to_scalar::<f32>().unwrap()
+    );
+    let g1 = out.loss.backward().unwrap();
+    let g2 = manual.backward().unwrap();
+    for (name, var) in model.params().vars() {
+        match (g1.get(var.as_tensor()), g2.get(var.as_tensor())) {
+            (Some(a), Some(b)) => {
+                let d = max_abs_diff(a, b);
+                let scale = b
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                assert!(d <= 1e-5 * scale.max(1e-3), "{name}: {d} of {scale}");
+            }
+            (None, None) => {}
+            _ => panic!("{name}: a gradient on one side only"),
+        }
+    }
+}
+
+#[test]
+fn no_dual_branch_and_no_constraint_are_different_ablations() {
+    let model = perturbed(ModelConfig::tiny());
+    let (input, flow) = batch(&model, 2, 8);
+    let grads = |cfg: &ObjectiveConfig| {
+        let out = model.loss(&input, &flow, cfg).unwrap();
+        (out.metrics.objective.loss, out.loss.backward().unwrap())
+    };
+    let (l_dual, g_dual) = grads(&ObjectiveConfig {
+        dual_branch: false,
+        ..Default::default()
+    });
+    let (l_constraint, g_constraint) = grads(&ObjectiveConfig {
+        lambda_tc: 0.0,
+        ..Default::default()
+    });
+    assert_ne!(l_dual, l_constraint, "L_q vs L_q + L_r");
+    let name = "paligemma_with_expert.gemma_expert.model.layers.0.mlp.up_proj.weight";
+    let var = model
+        .params()
+        .vars()
+        .into_iter()
+        .find(|(n, _)| n == name)
+        .unwrap()
+        .1;
+    let d = max_abs_diff(
+        g_dual.get(var.as_tensor()).unwrap(),
+        g_constraint.get(var.as_tensor()).unwrap(),
+    );
+    assert!(d > 1e-6, "the expert's gradient differs by {d}");
 }

@@ -76,16 +76,19 @@ pub struct StepStats {
     pub skipped: Vec<String>,
 }
 
-/// Whether weight decay applies to a parameter, by its dotted name. No decay for:
+/// Whether weight decay applies to a parameter, by its dotted name. No decay for exactly:
 ///
 /// - biases: the last segment is `bias` or ends in `_bias`;
-/// - norms: a segment contains `norm` (`layernorm`, `input_layernorm`, `rmsnorm`, `norm1`,
-///   `final_norm`, …) or is `ln`, `ln_<x>` or `ln<digits>`;
-/// - gains and gates: the last segment is `gain`, `scale`, `gate` or contains `alpha` (the
+/// - norm gains: the last segment is `weight`, `scale` or `gain` and the one before it is a
+///   norm (contains `norm` — `layernorm`, `input_layernorm`, `norm1`, `final_norm`, … — or is
+///   `ln`, `ln_<x>` or `ln<digits>`);
+/// - gains and gates: the last segment is `gain`, `scale` or `gate`, or contains `alpha` (the
 ///   quotient gate logit α).
 ///
-/// Everything else decays — matrices, embeddings and `gate_proj` (a Gemma MLP matrix; only a
-/// segment that *is* `gate` counts as a gate).
+/// Everything else decays — matrices, embeddings, `gate_proj` (a Gemma MLP matrix; only a
+/// segment that *is* `gate` counts as a gate) and the adaRMS modulation matrices
+/// `…layernorm.dense.weight` (a dense layer inside a norm, ≈ 116 M parameters at pi05).
+/// openpi (JAX and PyTorch) and LeRobot's PI05 decay every parameter (DESIGN §15).
 pub fn decays(name: &str) -> bool {
     let lower = name.to_ascii_lowercase();
     let segments: Vec<&str> = lower.split('.').collect();
@@ -93,12 +96,14 @@ pub fn decays(name: &str) -> bool {
     if last == "bias" || last.ends_with("_bias") {
         return false;
     }
-    let is_ln = |s: &str| {
-        s == "ln"
+    let is_norm = |s: &str| {
+        s.contains("norm")
+            || s == "ln"
             || s.starts_with("ln_")
             || (s.len() > 2 && s.starts_with("ln") && s[2..].bytes().all(|b| b.is_ascii_digit()))
     };
-    if segments.iter().any(|s| s.contains("norm") || is_ln(s)) {
+    let parent = segments.len().checked_sub(2).map(|i| segments[i]);
+    if matches!(last, "weight" | "scale" | "gain") && parent.is_some_and(is_norm) {
         return false;
     }
     if matches!(last, "gain" | "scale" | "gate") || last.contains("alpha") {
@@ -505,6 +510,8 @@ mod tests {
             "embed_tokens.weight",
             "action_in_proj.weight",
             "lnx.weight",
+            "paligemma_with_expert.gemma_expert.model.layers.0.input_layernorm.dense.weight",
+            "paligemma_with_expert.gemma_expert.model.norm.dense.weight",
         ] {
             assert!(decays(name), "{name}");
         }
@@ -519,6 +526,11 @@ mod tests {
             "quotient.gate",
             "expert.time_mlp.gain",
             "head.out_bias",
+            "paligemma_with_expert.gemma_expert.model.layers.0.input_layernorm.dense.bias",
+            "paligemma_with_expert.paligemma.model.language_model.norm.weight",
+            "paligemma_with_expert.paligemma.model.vision_tower.vision_model.post_layernorm.weight",
+            "quovla.quotient.layers.0.ln_attn.weight",
+            "quovla.quotient.alpha",
         ] {
             assert!(!decays(name), "{name}");
         }

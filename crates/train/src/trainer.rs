@@ -287,6 +287,9 @@ pub fn train(
         // (AdamW keeps the frozen names as a set: one also listed in `freeze` is harmless.)
         frozen.extend(IMAGE_ONLY_PARAMS.iter().flat_map(|p| names_under(p)));
     }
+    // π0.5's last VLM layer after its keys/values and the final norm feed nothing the
+    // expert reads (DESIGN §15): no gradient reaches them.
+    frozen.extend(model.config().unreached_by_actions());
     optimizer.freeze(frozen)?;
     let mut loader = TrainLoader::new(&dataset, loader_options.clone(), loader_state, device)?;
     let schedule = Schedule::new(&config.optimizer, &config.schedule);
