@@ -183,6 +183,16 @@ pub struct FlowNoise {
 }
 
 impl FlowNoise {
+    /// openpi's flow-matching pair for actions `a [B, T, D]`: the noisy actions
+    /// `x_τ = τ·ε + (1 − τ)·a` and the target velocity `u = ε − a` (τ = 1 is pure noise).
+    pub fn interpolate(&self, a: &Tensor) -> Result<(Tensor, Tensor)> {
+        let b = a.dim(0)?;
+        let tau = Tensor::from_slice(&self.tau, (b, 1, 1), a.device())?;
+        let x_t = (self.noise.broadcast_mul(&tau)? + a.broadcast_mul(&(tau.neg()? + 1.0)?)?)?;
+        let u = (&self.noise - a)?;
+        Ok((x_t, u))
+    }
+
     /// openpi's draws: `ε ~ N(0, I)`, `τ ~ Beta(1.5, 1)·0.999 + 0.001`.
     pub fn draw(rng: &mut Rng, b: usize, t: usize, d: usize, device: &Device) -> Result<FlowNoise> {
         let noise = Tensor::from_vec(rng.normal_vec(b * t * d, 1.0), (b, t, d), device)?;
@@ -802,11 +812,7 @@ impl QuoVla {
         raw_branch: bool,
         raw_route: RawRoute,
     ) -> Result<Branches> {
-        let a = &input.actions;
-        let b = a.dim(0)?;
-        let tau = Tensor::from_slice(&flow.tau, (b, 1, 1), &self.device)?;
-        let x_t = (flow.noise.broadcast_mul(&tau)? + a.broadcast_mul(&(tau.neg()? + 1.0)?)?)?;
-        let u = (&flow.noise - a)?;
+        let (x_t, u) = flow.interpolate(&input.actions)?;
         let prefix = self.prefix(&input.prefix)?;
         let (ctx_q, quotient) = self.quantized_context(&prefix)?;
         let v_q = self.velocity(&ctx_q, &x_t, &flow.tau)?;
