@@ -585,7 +585,7 @@ pub fn degenerate_dims(s: &FeatureStats) -> Vec<usize> {
         .iter()
         .zip(&s.quantiles[4])
         .enumerate()
-        .filter(|(_, (lo, hi))| quovla_stats::is_degenerate(**lo as f32, **hi as f32))
+        .filter(|(_, (lo, hi))| quovla_stats::is_degenerate(**lo, **hi))
         .map(|(d, _)| d)
         .collect()
 }

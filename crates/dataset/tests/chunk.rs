@@ -42,7 +42,7 @@ fn rows_by_frame(c: &ChunkDataset) -> RowMap {
 }
 
 fn norm(x: f32, q01: f64, q99: f64) -> f32 {
-    quovla_stats::normalize_one(x, q01 as f32, q99 as f32, false)
+    quovla_stats::normalize_one(x, q01, q99, false)
 }
 
 #[test]

@@ -97,8 +97,8 @@ fn quantile_normalizer(
         return Err(StatsError::MissingQuantiles);
     };
     let n = Normalizer {
-        q01: q01.iter().map(|&v| v as f32).collect(),
-        q99: q99.iter().map(|&v| v as f32).collect(),
+        q01: q01.to_vec(),
+        q99: q99.to_vec(),
         clip,
     };
     if n.q01.len() != n.q99.len() {

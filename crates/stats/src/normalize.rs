@@ -6,11 +6,11 @@ use crate::StatsError;
 pub const DEFAULT_MAX_DIM: usize = 32;
 
 /// The `+ 1e-6` of the formula and the threshold below which a dimension counts as
-/// constant, both as f32 (numpy turns the Python float into the array's float32).
-pub const EPSILON: f32 = 1e-6;
+/// constant, in f64 like openpi's (its norm stats are float64 arrays).
+pub const EPSILON: f64 = 1e-6;
 
-/// Whether a dimension is degenerate: `q99 − q01 < 1e-6`, computed in f32.
-pub fn is_degenerate(q01: f32, q99: f32) -> bool {
+/// Whether a dimension is degenerate: `q99 − q01 < 1e-6`, computed in f64.
+pub fn is_degenerate(q01: f64, q99: f64) -> bool {
     // Written as "not at least" so that a NaN bound also counts as degenerate.
     !matches!(
         (q99 - q01).partial_cmp(&EPSILON),
@@ -22,11 +22,12 @@ pub fn is_degenerate(q01: f32, q99: f32) -> bool {
 /// `x̂ = (x − q01) / (q99 − q01 + 1e-6) · 2 − 1`, and back:
 /// `x = (x̂ + 1) / 2 · (q99 − q01 + 1e-6) + q01`.
 ///
-/// Arithmetic: f32, operation by operation in that order (no fused multiply-add), which is
-/// what numpy computes for openpi's `(x - q01) / (q99 - q01 + 1e-6) * 2.0 - 1.0` when `x`,
-/// `q01` and `q99` are float32 arrays. (openpi itself loads `norm_stats.json` into float64
-/// arrays, where numpy computes in f64 and the result, rounded to f32, can differ from
-/// this by an ulp.)
+/// Arithmetic: openpi's. It loads `norm_stats.json` into float64 arrays, so numpy computes
+/// `(x - q01) / (q99 - q01 + 1e-6) * 2.0 - 1.0` in f64 on the float32 data, operation by
+/// operation in that order, and the result is rounded to f32 once. The quantiles are kept
+/// as the f64 values the JSON text gives (as openpi parses them). In f32 a dimension with a
+/// large offset and a small spread (values ≈ 10⁴, `q99 − q01` ≈ 0.04) lost up to 1e-2 of
+/// the normalized value (DESIGN §15).
 ///
 /// A degenerate dimension ([`is_degenerate`]) normalizes to 0 and denormalizes to `q01`
 /// whatever the input: for a constant dimension that is the constant itself, and 0 keeps
@@ -36,9 +37,9 @@ pub fn is_degenerate(q01: f32, q99: f32) -> bool {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Normalizer {
     /// 1 % quantile per real dimension.
-    pub q01: Vec<f32>,
+    pub q01: Vec<f64>,
     /// 99 % quantile per real dimension.
-    pub q99: Vec<f32>,
+    pub q99: Vec<f64>,
     /// Clamp normalized values to `[-1, 1]`.
     pub clip: bool,
 }
@@ -143,13 +144,14 @@ impl Normalizer {
     }
 }
 
-/// One value: `(x − q01) / (q99 − q01 + 1e-6) · 2 − 1` in f32, or 0 for a degenerate dim.
+/// One value: `(x − q01) / (q99 − q01 + 1e-6) · 2 − 1` in f64, rounded to f32 once; 0 for
+/// a degenerate dim.
 #[inline]
-pub fn normalize_one(x: f32, q01: f32, q99: f32, clip: bool) -> f32 {
+pub fn normalize_one(x: f32, q01: f64, q99: f64, clip: bool) -> f32 {
     if is_degenerate(q01, q99) {
         return 0.0;
     }
-    let y = (x - q01) / (q99 - q01 + EPSILON) * 2.0 - 1.0;
+    let y = ((f64::from(x) - q01) / (q99 - q01 + EPSILON) * 2.0 - 1.0) as f32;
     if clip {
         y.clamp(-1.0, 1.0)
     } else {
@@ -157,14 +159,14 @@ pub fn normalize_one(x: f32, q01: f32, q99: f32, clip: bool) -> f32 {
     }
 }
 
-/// One value: `(x̂ + 1) / 2 · (q99 − q01 + 1e-6) + q01` in f32, or `q01` for a degenerate
-/// dim.
+/// One value: `(x̂ + 1) / 2 · (q99 − q01 + 1e-6) + q01` in f64, rounded to f32 once (openpi's
+/// `Unnormalize` on float64 stats); `q01` for a degenerate dim.
 #[inline]
-pub fn denormalize_one(xhat: f32, q01: f32, q99: f32) -> f32 {
+pub fn denormalize_one(xhat: f32, q01: f64, q99: f64) -> f32 {
     if is_degenerate(q01, q99) {
-        return q01;
+        return q01 as f32;
     }
-    (xhat + 1.0) / 2.0 * (q99 - q01 + EPSILON) + q01
+    ((f64::from(xhat) + 1.0) / 2.0 * (q99 - q01 + EPSILON) + q01) as f32
 }
 
 #[cfg(test)]

@@ -267,19 +267,18 @@ impl Stats {
     }
 
     /// The dimensions whose `q99 − q01` is below 1e-6 (constant, or nearly): quantile
-    /// normalization maps them to 0. Decided exactly as [`Normalizer`] decides it, on the
-    /// quantiles rounded to f32 (the precision the normalizer works in).
+    /// normalization maps them to 0. Decided exactly as [`Normalizer`] decides it (in f64).
     pub fn degenerate_dims(&self) -> Vec<usize> {
         (0..self.dims())
-            .filter(|&d| is_degenerate(self.q01[d] as f32, self.q99[d] as f32))
+            .filter(|&d| is_degenerate(self.q01[d], self.q99[d]))
             .collect()
     }
 
-    /// The quantile normalizer for these stats (q01/q99 rounded to f32).
+    /// The quantile normalizer for these stats.
     pub fn normalizer(&self, clip: bool) -> Normalizer {
         Normalizer {
-            q01: self.q01.iter().map(|&v| v as f32).collect(),
-            q99: self.q99.iter().map(|&v| v as f32).collect(),
+            q01: self.q01.clone(),
+            q99: self.q99.clone(),
             clip,
         }
     }

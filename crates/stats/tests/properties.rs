@@ -307,12 +307,38 @@ fn refused_batch_leaves_state_unchanged() {
 }
 
 /// openpi's formula in f32, written out independently.
-fn openpi_f32(x: f32, q01: f32, q99: f32) -> f32 {
-    let num = x - q01;
-    let den = q99 - q01 + 1e-6f32;
+/// openpi's arithmetic: float32 data against float64 norm stats, so numpy computes in f64;
+/// the result is rounded to f32 once.
+fn openpi(x: f32, q01: f64, q99: f64) -> f32 {
+    let num = f64::from(x) - q01;
+    let den = q99 - q01 + 1e-6;
     let r = num / den;
-    let r2 = r * 2.0f32;
-    r2 - 1.0f32
+    let r2 = r * 2.0;
+    (r2 - 1.0) as f32
+}
+
+#[test]
+fn a_large_offset_with_a_small_spread_keeps_its_precision() {
+    // A state dim near 10⁴ spread over 0.044: in f32, x − q01 keeps only ≈ 1e-3 of x's
+    // spread, and the normalized value was off by up to 1e-2.
+    let (q01, q99) = (10_000.012_3f64, 10_000.056_3f64);
+    let norm = Normalizer {
+        q01: vec![q01],
+        q99: vec![q99],
+        clip: false,
+    };
+    let mut worst_f32 = 0f32;
+    for i in 0..=200 {
+        let x = (q01 + (q99 - q01) * (i as f64 / 200.0)) as f32;
+        let mut out = [0f32; 1];
+        norm.normalize_into(&[x], &mut out).expect("normalize");
+        assert_eq!(out[0].to_bits(), openpi(x, q01, q99).to_bits(), "x = {x}");
+        let in_f32 = (x - q01 as f32) / (q99 as f32 - q01 as f32 + 1e-6f32) * 2.0 - 1.0;
+        worst_f32 = worst_f32.max((in_f32 - out[0]).abs());
+        let back = norm.denormalize(&out).expect("denormalize");
+        assert_eq!(back[0], x, "one f32 rounding each way keeps x");
+    }
+    assert!(worst_f32 > 1e-3, "f32 arithmetic would lose {worst_f32}");
 }
 
 #[test]
@@ -324,8 +350,8 @@ fn normalization_matches_formula_and_round_trips() {
         let mut q99 = Vec::new();
         for _ in 0..dims {
             let scale = 10f64.powi(rng.below(9) as i32 - 4);
-            let a = ((rng.unit() - 0.5) * scale) as f32;
-            let w = (rng.unit() * scale + 1e-5) as f32;
+            let a = (rng.unit() - 0.5) * scale;
+            let w = rng.unit() * scale + 1e-5;
             q01.push(a);
             q99.push(a + w);
         }
@@ -336,21 +362,21 @@ fn normalization_matches_formula_and_round_trips() {
         };
         let x: Vec<f32> = (0..dims)
             .map(|d| {
-                let w = f64::from(q99[d] - q01[d]);
-                (f64::from(q01[d]) + (rng.unit() * 1.4 - 0.2) * w) as f32
+                let w = q99[d] - q01[d];
+                (q01[d] + (rng.unit() * 1.4 - 0.2) * w) as f32
             })
             .collect();
         let mut out = vec![f32::NAN; 32];
         norm.normalize_into(&x, &mut out).expect("normalize");
         for d in 0..dims {
-            assert_eq!(out[d].to_bits(), openpi_f32(x[d], q01[d], q99[d]).to_bits());
+            assert_eq!(out[d].to_bits(), openpi(x[d], q01[d], q99[d]).to_bits());
         }
         assert!(out[dims..].iter().all(|&v| v.to_bits() == 0));
         let back = norm.denormalize(&out).expect("denormalize");
         for d in 0..dims {
-            // f32 rounding of a handful of operations, relative to the range.
-            let w = q99[d] - q01[d] + 1e-6;
-            let scale = w.max(x[d].abs()).max(q01[d].abs());
+            // One f32 rounding each way, relative to the range.
+            let w = (q99[d] - q01[d] + 1e-6) as f32;
+            let scale = w.max(x[d].abs()).max(q01[d].abs() as f32);
             assert!(
                 (back[d] - x[d]).abs() <= 8.0 * f32::EPSILON * scale,
                 "dim {d}: {} -> {} -> {}",
