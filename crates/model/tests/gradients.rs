@@ -514,3 +514,34 @@ fn no_dual_branch_and_no_constraint_are_different_ablations() {
     );
     assert!(d > 1e-6, "the expert's gradient differs by {d}");
 }
+
+#[test]
+fn the_standard_ste_changes_the_vlm_update_direction_not_only_its_scale() {
+    // Under Adam a gradient scaled by a constant gives the same update; with the raw route
+    // trained the VLM gets L_r's gradient unscaled beside g × the quantized route's, so the
+    // gate changes the direction of the VLM's gradient, not only its size.
+    let direction = |ste: Ste| {
+        let mut c = ModelConfig::tiny();
+        c.quotient.ste = ste;
+        let model = perturbed(c);
+        let (input, flow) = batch(&model, 2, 9);
+        let out = model
+            .loss(&input, &flow, &ObjectiveConfig::default())
+            .unwrap();
+        let grads = out.loss.backward().unwrap();
+        let name =
+            "paligemma_with_expert.paligemma.model.language_model.layers.0.mlp.up_proj.weight";
+        let var = model
+            .params()
+            .vars()
+            .into_iter()
+            .find(|(n, _)| n == name)
+            .unwrap()
+            .1;
+        let g = grads.get(var.as_tensor()).unwrap();
+        let norm = g.sqr().unwrap().sum_all().unwrap().sqrt().unwrap();
+        g.broadcast_div(&norm).unwrap()
+    };
+    let d = max_abs_diff(&direction(Ste::Gated), &direction(Ste::Standard));
+    assert!(d > 1e-4, "the directions differ by {d}");
+}

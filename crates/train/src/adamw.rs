@@ -24,6 +24,9 @@ use candle_core::{DType, Tensor, Var};
 use crate::config::OptimizerConfig;
 use crate::error::{CandleExt, Error, Result};
 
+/// The quotient gate's logit, the parameter `alpha_lr_scale` applies to.
+pub const ALPHA: &str = "quovla.quotient.alpha";
+
 /// Name of the step-count tensor in the state file (`int64`, shape `[1]`).
 pub const STEP_TENSOR: &str = "step";
 
@@ -43,6 +46,8 @@ pub struct AdamWOptions {
     /// A parameter without a gradient is skipped (left as it is, moments too) instead of
     /// being an error.
     pub allow_missing_grads: bool,
+    /// Per-parameter learning-rate multipliers, by exact name (the quotient gate's α).
+    pub lr_scales: Vec<(String, f64)>,
 }
 
 impl Default for AdamWOptions {
@@ -61,6 +66,11 @@ impl AdamWOptions {
             weight_decay: c.weight_decay,
             clip_norm: Some(c.clip_norm),
             allow_missing_grads: false,
+            lr_scales: if c.alpha_lr_scale == 1.0 {
+                Vec::new()
+            } else {
+                vec![(ALPHA.to_string(), c.alpha_lr_scale)]
+            },
         }
     }
 }
@@ -359,6 +369,11 @@ impl AdamW {
             let Some(mut g) = g else { continue };
             let ctx = || format!("AdamW update of {name}");
             let wd = if decays(name) { o.weight_decay } else { 0.0 };
+            let lr = o
+                .lr_scales
+                .iter()
+                .find(|(n, _)| n == name)
+                .map_or(lr, |(_, s)| lr * s);
             if one_pass && p.device().is_cpu() && p.dtype() == DType::F32 {
                 let c = Coefficients {
                     clip: scale,
@@ -781,6 +796,30 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("\"a\"") && e.contains("sorted"), "{e}");
+    }
+
+    #[test]
+    fn alpha_gets_its_own_learning_rate() {
+        let dev = Device::Cpu;
+        let params = vec![
+            (ALPHA.to_string(), Var::new(&[0.0f32], &dev).unwrap()),
+            ("w".to_string(), Var::new(&[0.0f32], &dev).unwrap()),
+        ];
+        let loss = (params[0].1.as_tensor() + params[1].1.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let grads = loss.backward().unwrap();
+        let config = OptimizerConfig {
+            weight_decay: 0.0,
+            alpha_lr_scale: 40.0,
+            ..OptimizerConfig::default()
+        };
+        let mut opt = AdamW::new(&params, AdamWOptions::from_config(&config)).unwrap();
+        opt.step(&params, &grads, 1e-3).unwrap();
+        let moved = |i: usize| params[i].1.as_tensor().to_vec1::<f32>().unwrap()[0];
+        let ratio = moved(0) / moved(1);
+        assert!((ratio - 40.0).abs() < 1e-3, "{ratio}");
     }
 
     #[test]

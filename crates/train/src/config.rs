@@ -179,6 +179,10 @@ pub struct TrainConfig {
 pub struct QuotientConfig {
     /// Off: `H̃ = H`, no raw branch (the "no quantization" ablation). Default true.
     pub enabled: bool,
+    /// Which prefix states the block quantizes: `per_layer` (default; every VLM layer's
+    /// input, read through that layer's own key/value projections) or `final` (the final
+    /// prefix, read through the expert's own projections). DESIGN §15.
+    pub route: quovla_model::QuotientRoute,
     /// Layers `L_q` (default 1).
     pub layers: usize,
     /// Attention heads (default 8).
@@ -197,6 +201,7 @@ impl Default for QuotientConfig {
     fn default() -> Self {
         QuotientConfig {
             enabled: true,
+            route: quovla_model::QuotientRoute::PerLayer,
             layers: 1,
             heads: 8,
             bits: 8,
@@ -226,11 +231,16 @@ pub struct OptimizerConfig {
     pub weight_decay: f64,
     /// Global gradient-norm limit (default 1).
     pub clip_norm: f64,
+    /// Learning-rate multiplier of the quotient gate's logit α (default 1). Under Adam an
+    /// update of α is at most about the learning rate, so over the pi05 schedule (2.5e-5)
+    /// the gate barely moves at 1; DESIGN §15 "Switches that switch".
+    pub alpha_lr_scale: f64,
 }
 
 impl Default for OptimizerConfig {
     fn default() -> Self {
         OptimizerConfig {
+            alpha_lr_scale: 1.0,
             lr: 2.5e-5,
             beta1: 0.9,
             beta2: 0.95,
@@ -496,6 +506,7 @@ impl TrainConfig {
 
         let p = &self.optimizer;
         positive("optimizer.lr", p.lr)?;
+        positive("optimizer.alpha_lr_scale", p.alpha_lr_scale)?;
         range("optimizer.beta1", p.beta1, 0.0, 1.0, false)?;
         range("optimizer.beta2", p.beta2, 0.0, 1.0, false)?;
         positive("optimizer.eps", p.eps)?;

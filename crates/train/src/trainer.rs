@@ -35,6 +35,7 @@ pub fn model_config(config: &TrainConfig, shape: &DataShape) -> Result<ModelConf
     };
     let q = &config.quotient;
     m.quotient.enabled = q.enabled;
+    m.quotient.route = q.route;
     m.quotient.layers = q.layers;
     m.quotient.heads = q.heads;
     m.quotient.bits = q.bits;
