@@ -9,16 +9,17 @@ objective follow crates/model (DESIGN §6, §7, §11) op for op:
   linear projector.
 * Gemma prefix: text embeddings × √d, bidirectional attention over real tokens (additive −1e9 on
   padding / missing-camera keys), RoPE half-split at positions cumsum(valid) − 1, GQA, RMSNorm
-  x·(1+w), GeGLU (GELU-tanh), final RMSNorm → H.
-* Quotient block: post-LN layer, MHA with biases and no RoPE, per-token symmetric quantizer
-  Q_b (round half away from zero, like Rust's f32::round), gated STE
-  Q_b(H_att) + (g·H_att − sg(g·H_att)), g = g_min + (1 − g_min)·σ(α), GELU-tanh MLP.
-* Action expert: adaRMS ([scale, shift, gate] = Dense(cond)), its own prefix k/v projections
-  (quovla.expert_prefix.*), keys roped at the prefix positions, action tokens at n_valid + t,
-  time MLP swish(W2 swish(W1 posemb(τ))) with periods 4e-3…4, action_in/out_proj.
-* Objective: L_q over real action dims, raw branch v_r = G(x_τ, τ | sg(H)) under
-  torch.no_grad(), N(v) with sqrt(var + 1e-12) + 1e-6, C(v) with first and second differences,
-  L = L_q + λ_tc·mean([C(N(v_q)) − C(N(v_r))]_+).
+  x·(1+w), GeGLU (GELU-tanh); each layer's input x_ℓ and keys/values kept (π0.5's KV cache).
+* Quotient block (the `per_layer` route, DESIGN §15): post-LN layer, MHA with biases and no
+  RoPE, per-token symmetric quantizer Q_b (round half away from zero, like Rust's f32::round),
+  gated STE Q_b(H_att) + (g·H_att − sg(g·H_att)), g = g_min + (1 − g_min)·σ(α), GELU-tanh MLP;
+  applied (one set of weights) to each x_ℓ, then VLM layer ℓ's own norm and k/v projections.
+* Action expert: adaRMS ([scale, shift, gate] = Dense(cond)); layer ℓ attends to the prefix
+  keys/values of VLM layer ℓ (raw route) or of the quantized x_ℓ (quantized route); action
+  tokens at n_valid + t, time MLP swish(W2 swish(W1 posemb(τ))) with periods 4e-3…4.
+* Objective: L_q over real action dims; the raw route v_r = G(x_τ, τ | H) on the graph with its
+  own L_r and, detached, the hinge's reference; N(v) with sqrt(var + 1e-12) + 1e-6, C(v) with
+  first and second differences, L = L_q + L_r + λ_tc·mean([C(N(v_q)) − C(N(v_r))]_+).
 
 Usage:
   python bench/torch_tiny.py [--iters N] [--warmup W] [--batch 8] [--json PATH]
@@ -130,6 +131,11 @@ def param_specs(c: Config) -> list[tuple[str, tuple[int, ...], tuple]]:
         add(f"{p}.weight", (w,), ("ones",))
         add(f"{p}.bias", (w,), ("zeros",))
 
+    def zero_init(name):
+        for i, (n, shape, _) in enumerate(s):
+            if n == name:
+                s[i] = (n, shape, ("zeros",))
+
     def gemma_layer(p, g: Gemma, cond):
         q, kv = g.heads * g.head_dim, g.kv_heads * g.head_dim
         linear(f"{p}.self_attn.q_proj", g.width, q, False)
@@ -167,9 +173,6 @@ def param_specs(c: Config) -> list[tuple[str, tuple[int, ...], tuple]]:
     e = c.expert
     for i in range(e.layers):
         gemma_layer(f"{EX}.layers.{i}", e, e.width)
-        kv = e.kv_heads * e.head_dim
-        linear(f"quovla.expert_prefix.layers.{i}.k_proj", c.vlm.width, kv, False)
-        linear(f"quovla.expert_prefix.layers.{i}.v_proj", c.vlm.width, kv, False)
     add(f"{EX}.norm.dense.weight", (3 * e.width, e.width), ("zeros",))
     add(f"{EX}.norm.dense.bias", (3 * e.width,), ("zeros",))
     linear("action_in_proj", c.action_dim, e.width, True)
@@ -187,6 +190,8 @@ def param_specs(c: Config) -> list[tuple[str, tuple[int, ...], tuple]]:
             linear(f"{p}.mlp.fc1", d, q.mlp, True)
             linear(f"{p}.mlp.fc2", q.mlp, d, True)
             layer_norm(f"{p}.ln_mlp", d)
+            zero_init(f"{p}.attn.out_proj.weight")
+            zero_init(f"{p}.mlp.fc2.weight")
         if q.gated:
             add("quovla.quotient.alpha", (1,), ("constant", q.alpha_init))
     s.sort(key=lambda t: t[0])
@@ -315,8 +320,8 @@ class QuoVla:
         return linear(x, p, "paligemma_with_expert.paligemma.model.multi_modal_projector.linear")
 
     def prefix(self, images, image_masks, token_ids, token_mask):
-        """images [C, B, 3, S, S], image_masks [C, B] bool, token_ids/mask [B, L] →
-        (H [B, M, d], valid [B, M] bool, positions [B, M] int64)."""
+        """images [C, B, 3, S, S], image_masks [C, B] bool, token_ids/mask [B, L] → H [B, M, d],
+        each layer's input and keys/values, valid [B, M] bool, positions [B, M] int64."""
         c, p = self.c, self.p
         cams, b = images.shape[0], images.shape[1]
         n = c.vision.tokens
@@ -332,9 +337,14 @@ class QuoVla:
         g = c.vlm
         cos, sin = rope_tables(positions, g.head_dim, c.rope_theta)
         mask = self.key_mask(valid, 0)
+        inputs, kv = [], []
         for i in range(g.layers):
-            x = self.vlm_layer(x, f"{LM}.layers.{i}", g, cos, sin, mask)
-        return gemma_rms_norm(x, p[f"{LM}.norm.weight"], c.rms_eps), valid, positions
+            inputs.append(x)
+            x, k, v = self.vlm_layer(x, f"{LM}.layers.{i}", g, cos, sin, mask)
+            kv.append((k, v))
+        hidden = gemma_rms_norm(x, p[f"{LM}.norm.weight"], c.rms_eps)
+        return {"hidden": hidden, "inputs": inputs, "kv": kv, "valid": valid, "positions": positions,
+                "cos": cos, "sin": sin}
 
     @staticmethod
     def key_mask(valid, extra):
@@ -342,15 +352,20 @@ class QuoVla:
         ok = torch.cat([valid, torch.ones(b, extra, dtype=torch.bool)], 1) if extra else valid
         return torch.where(ok, 0.0, MASKED).to(torch.float32)[:, None, None, :]
 
-    def vlm_layer(self, x, l, g, cos, sin, mask):
-        p, eps = self.p, self.c.rms_eps
-        h = gemma_rms_norm(x, p[f"{l}.input_layernorm.weight"], eps)
-        q = apply_rope(split_heads(linear(h, p, f"{l}.self_attn.q_proj", False), g.heads), cos, sin)
+    def vlm_kv(self, x, l, g, cos, sin):
+        p = self.p
+        h = gemma_rms_norm(x, p[f"{l}.input_layernorm.weight"], self.c.rms_eps)
         k = apply_rope(split_heads(linear(h, p, f"{l}.self_attn.k_proj", False), g.kv_heads), cos, sin)
         v = split_heads(linear(h, p, f"{l}.self_attn.v_proj", False), g.kv_heads)
+        return h, k, v
+
+    def vlm_layer(self, x, l, g, cos, sin, mask):
+        p, eps = self.p, self.c.rms_eps
+        h, k, v = self.vlm_kv(x, l, g, cos, sin)
+        q = apply_rope(split_heads(linear(h, p, f"{l}.self_attn.q_proj", False), g.heads), cos, sin)
         x = x + linear(attention(q, k, v, mask), p, f"{l}.self_attn.o_proj", False)
         h = gemma_rms_norm(x, p[f"{l}.post_attention_layernorm.weight"], eps)
-        return x + self.geglu(h, l)
+        return x + self.geglu(h, l), k, v
 
     def geglu(self, h, l):
         p = self.p
@@ -377,8 +392,6 @@ class QuoVla:
 
     def quotient(self, hidden, valid):
         q, p, eps = self.c.quotient, self.p, self.c.ln_eps
-        if not q.enabled:
-            return hidden, 0.0
         mask = self.key_mask(valid, 0)
         vcol = valid.float()[..., None]
         g = self.gate()
@@ -404,19 +417,23 @@ class QuoVla:
 
     # ---- action expert
 
-    def expert_context(self, hidden, valid, positions):
-        e, p = self.c.expert, self.p
-        cos, sin = rope_tables(positions, e.head_dim, self.c.rope_theta)
-        kv = []
-        for i in range(e.layers):
-            pre = f"quovla.expert_prefix.layers.{i}"
-            k = apply_rope(split_heads(linear(hidden, p, f"{pre}.k_proj", False), e.kv_heads), cos, sin)
-            v = split_heads(linear(hidden, p, f"{pre}.v_proj", False), e.kv_heads)
-            kv.append((k, v))
+    def context(self, kv, valid):
         t = self.c.horizon
         n = valid.long().sum(1, keepdim=True)
         action_positions = n + torch.arange(t)[None]
         return kv, self.key_mask(valid, t), action_positions
+
+    def quantized_kv(self, pre):
+        """The per_layer route: the block over each x_ℓ, then VLM layer ℓ's own k/v."""
+        if not self.c.quotient.enabled:
+            return pre["kv"], 0.0
+        kv, err = [], 0.0
+        for i, x in enumerate(pre["inputs"]):
+            x_tilde, e = self.quotient(x, pre["valid"])
+            err += e
+            _, k, v = self.vlm_kv(x_tilde, f"{LM}.layers.{i}", self.c.vlm, pre["cos"], pre["sin"])
+            kv.append((k, v))
+        return kv, err / max(len(kv), 1)
 
     def time_cond(self, tau):
         pe = posemb_sincos(tau, self.c.expert.width, 4e-3, 4.0)
@@ -456,17 +473,23 @@ class QuoVla:
         t3 = tau[:, None, None]
         x_t = noise * t3 + a * (1.0 - t3)
         u = noise - a
-        hidden, valid, positions = self.prefix(batch["images"], batch["image_masks"],
-                                               batch["token_ids"], batch["token_mask"])
-        h_tilde, qerr = self.quotient(hidden, valid)
-        v_q = self.velocity(self.expert_context(h_tilde, valid, positions), x_t, tau)
-        v_r = None
+        pre = self.prefix(batch["images"], batch["image_masks"], batch["token_ids"], batch["token_mask"])
+        valid = pre["valid"]
+        kv_q, qerr = self.quantized_kv(pre)
+        v_q = self.velocity(self.context(kv_q, valid), x_t, tau)
+        v_r = v_r_graph = None
         if raw_branch:
-            with torch.no_grad():
-                v_r = self.velocity(self.expert_context(hidden.detach(), valid, positions), x_t, tau)
+            # The raw route (π0.5): on the graph for L_r, detached for the hinge.
+            v_r_graph = self.velocity(self.context(pre["kv"], valid), x_t, tau)
+            v_r = v_r_graph.detach()
         real = batch["real_action_dims"]
         out = objective(v_q[..., :real], None if v_r is None else v_r[..., :real], u[..., :real],
                         replace(obj, dual_branch=raw_branch))
+        if v_r_graph is not None:
+            l_r = (v_r_graph[..., :real] - u[..., :real]).square().mean()
+            out["l_r"] = l_r
+            out["loss"] = out["loss"] + l_r
+        hidden = pre["hidden"]
         out["quant_error"] = qerr
         out["gate"] = float(self.gate().detach().reshape(())) if self.c.quotient.enabled else 1.0
         out["hidden"], out["v_q"], out["v_r"] = hidden, v_q, v_r
@@ -489,7 +512,7 @@ def temporal_complexity(v, l1, l2):
 def objective(v_q, v_r, u, obj: Objective):
     l_q = (v_q - u).square().mean()
     cq = temporal_complexity(standardize(v_q), obj.lambda1, obj.lambda2)
-    out = {"l_q": l_q, "c_q": cq.mean(), "l_tc": torch.zeros(()), "c_r": None}
+    out = {"l_q": l_q, "c_q": cq.mean(), "l_tc": torch.zeros(()), "l_r": torch.zeros(()), "c_r": None}
     loss = l_q
     if v_r is not None and obj.dual_branch:
         assert not v_r.requires_grad
@@ -655,7 +678,7 @@ def run_check(weights_path, inputs_path, rust_json=None):
     model = QuoVla(c, params)
     out = model.loss(batch, Objective())
     out["loss"].backward()
-    got = {k: float(out[k].detach()) for k in ("l_q", "l_tc", "loss", "c_q", "c_r")}
+    got = {k: float(out[k].detach()) for k in ("l_q", "l_tc", "l_r", "loss", "c_q", "c_r")}
     got.update(gate=out["gate"], quant_error=out["quant_error"])
     print("torch " + "  ".join(f"{k} {v:.7f}" for k, v in got.items()))
     report = {"torch": got, "tensors": {}, "grads": {}}
@@ -713,7 +736,7 @@ def run_check(weights_path, inputs_path, rust_json=None):
             rust = json.load(f)
         report["rust"] = rust
         ok = True
-        for k in ("l_q", "l_tc", "loss", "c_q", "c_r", "gate", "quant_error"):
+        for k in ("l_q", "l_tc", "l_r", "loss", "c_q", "c_r", "gate", "quant_error"):
             if rust.get(k) is None:
                 continue
             d = abs(got[k] - rust[k]) / max(abs(rust[k]), 1e-12)

@@ -139,6 +139,7 @@ fn main() -> BoxResult<()> {
         "loss": m.objective.loss,
         "l_q": m.objective.l_q,
         "l_tc": m.objective.l_tc,
+        "l_r": m.objective.l_r,
         "c_q": m.objective.c_q,
         "c_r": m.objective.c_r,
         "hinge_active": m.objective.hinge_active,
