@@ -160,7 +160,7 @@ pub struct StepOutput {
 pub struct Branches {
     /// `v_q = G(x_τ, τ | H̃)`, on the graph, `[B, T, D]`.
     pub v_q: Tensor,
-    /// `v_r = sg[G(x_τ, τ | H)]`, detached (absent when the raw branch is off): what the
+    /// `v_r = sg[G(x_τ, τ | H)]`, π0.5's velocity detached (absent when the raw branch is off): what the
     /// hinge compares against.
     pub v_r: Option<Tensor>,
     /// `G(x_τ, τ | H)` on the graph, for the raw route's own flow-matching loss `L_r`
