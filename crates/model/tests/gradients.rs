@@ -2,9 +2,11 @@
 //! paper's Table 5 is a switch that changes what it should.
 #![allow(clippy::unwrap_used)]
 
+mod common;
+use common::{max_abs_diff, perturbed};
+
 use candle_core::{DType, Device, Tensor};
-use quovla_model::config::{Init, ModelConfig, Ste};
-use quovla_model::params::fresh;
+use quovla_model::config::{ModelConfig, Ste};
 use quovla_model::{
     FlowNoise, ObjectiveConfig, PrefixInput, PromptFormat, QuoVla, RawRoute, Rng, Tokenizer,
     TrainInput,
@@ -65,40 +67,6 @@ fn batch(model: &QuoVla, b: usize, seed: u64) -> (TrainInput, FlowNoise) {
         },
         flow,
     )
-}
-
-/// `max |a − b|` over all elements.
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
-
-/// A fresh model whose zero-initialized modulation and norm weights are moved off zero (a
-/// "trained" state): at openpi's initialization the adaRMS gates are 0, so the expert's
-/// attention and MLP weights get no gradient on the first step by design.
-fn perturbed(config: ModelConfig) -> QuoVla {
-    let model = QuoVla::new(config.clone(), 11, &Device::Cpu).unwrap();
-    for spec in config.param_specs() {
-        if matches!(spec.init, Init::Zeros | Init::Ones | Init::Constant(_))
-            && spec.name != "quovla.quotient.alpha"
-        {
-            let mut s = spec.clone();
-            s.init = Init::Normal(0.05);
-            let noise = fresh(&s, 99, &Device::Cpu).unwrap();
-            let base = model.params().get(&spec.name).unwrap().detach();
-            model
-                .params()
-                .set(&spec.name, &(base + noise).unwrap(), "test")
-                .unwrap();
-        }
-    }
-    model
 }
 
 fn assert_every_parameter_learns(model: &QuoVla, objective: &ObjectiveConfig) {
@@ -181,6 +149,24 @@ fn every_parameter_learns_under_each_ablation() {
     assert_every_parameter_learns(&perturbed(ModelConfig::tiny()), &no_dual);
 }
 
+/// The objective on the batch's 7 real dims with `v_r` replaced by a plain tensor of its
+/// values (no graph at all).
+fn hinge_against_a_plain_copy(
+    br: &quovla_model::model::Branches,
+    cfg: &ObjectiveConfig,
+) -> quovla_model::objective::ObjectiveOutput {
+    let v_r = br.v_r.as_ref().unwrap();
+    let constant = Tensor::from_vec(
+        v_r.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        v_r.dims(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let real = |t: &Tensor| t.narrow(2, 0, 7).unwrap();
+    quovla_model::objective::objective(&real(&br.v_q), Some(&real(&constant)), &real(&br.u), cfg)
+        .unwrap()
+}
+
 #[test]
 fn the_raw_branch_is_a_constant_reference() {
     let model = perturbed(ModelConfig::tiny());
@@ -199,20 +185,7 @@ fn the_raw_branch_is_a_constant_reference() {
     let out = model.loss(&input, &flow, &cfg).unwrap();
     assert!(out.metrics.objective.c_r.is_some());
     assert_eq!(out.metrics.objective.l_r, None);
-    let constant = Tensor::from_vec(
-        v_r.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-        v_r.dims(),
-        &Device::Cpu,
-    )
-    .unwrap();
-    let real = |t: &Tensor| t.narrow(2, 0, 7).unwrap();
-    let manual = quovla_model::objective::objective(
-        &real(&br.v_q),
-        Some(&real(&constant)),
-        &real(&br.u),
-        &cfg,
-    )
-    .unwrap();
+    let manual = hinge_against_a_plain_copy(&br, &cfg);
     assert_eq!(out.metrics.objective.loss, manual.metrics.loss);
     let g1 = out.loss.backward().unwrap();
     let g2 = manual.loss.backward().unwrap();
@@ -433,20 +406,8 @@ fn the_trained_raw_route_adds_its_flow_loss_and_keeps_the_hinge_reference_consta
     let v_r = br.v_r.clone().unwrap();
     assert!(!v_r.track_op());
     // By hand: the hinge against a plain tensor of v_r's values, plus L_r on the graph.
-    let constant = Tensor::from_vec(
-        v_r.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-        v_r.dims(),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let hinge = hinge_against_a_plain_copy(&br, &cfg);
     let real = |t: &Tensor| t.narrow(2, 0, 7).unwrap();
-    let hinge = quovla_model::objective::objective(
-        &real(&br.v_q),
-        Some(&real(&constant)),
-        &real(&br.u),
-        &cfg,
-    )
-    .unwrap();
     let l_r = (real(&v_r_graph) - real(&br.u))
         .unwrap()
         .sqr()

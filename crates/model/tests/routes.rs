@@ -3,8 +3,10 @@
 //! changes.
 #![allow(clippy::unwrap_used)]
 
+mod common;
+use common::{max_abs_diff, perturbed};
+
 use candle_core::{Device, Tensor};
-use quovla_model::config::Init;
 use quovla_model::{
     euler_integrate, FlowNoise, ModelConfig, PrefixInput, PromptFormat, QuoVla, QuotientRoute, Rng,
     Tokenizer,
@@ -12,17 +14,6 @@ use quovla_model::{
 
 fn values(t: &Tensor) -> Vec<f32> {
     t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 #[test]
@@ -75,28 +66,6 @@ fn the_sampler_integrates_from_noise_at_one_to_zero() {
     }
 }
 
-/// A model with its zero/one-initialized parameters moved off their init, as trained.
-fn trained_like(config: ModelConfig) -> QuoVla {
-    let m = QuoVla::new(config.clone(), 4, &Device::Cpu).unwrap();
-    for spec in config.param_specs() {
-        if matches!(spec.init, Init::Normal(_)) {
-            continue;
-        }
-        let base = m.params().get(&spec.name).unwrap();
-        let mut rng = Rng::derive(17, &spec.name);
-        let noise = Tensor::from_vec(
-            rng.normal_vec(base.elem_count(), 0.2),
-            base.shape(),
-            &Device::Cpu,
-        )
-        .unwrap();
-        m.params()
-            .set(&spec.name, &(base + noise).unwrap(), "test")
-            .unwrap();
-    }
-    m
-}
-
 fn observation(model: &QuoVla, b: usize) -> (PrefixInput, Tensor, Vec<f32>) {
     let c = model.config();
     let d = Device::Cpu;
@@ -132,7 +101,7 @@ fn observation(model: &QuoVla, b: usize) -> (PrefixInput, Tensor, Vec<f32>) {
 fn with_and_without_block(route: QuotientRoute) -> (QuoVla, QuoVla) {
     let mut on = ModelConfig::tiny();
     on.quotient.route = route;
-    let on = trained_like(on);
+    let on = perturbed(on);
     let mut off = ModelConfig::tiny();
     off.quotient.enabled = false;
     let off = QuoVla::new(off, 0, &Device::Cpu).unwrap();
