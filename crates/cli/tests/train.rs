@@ -129,6 +129,33 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
         out.stdout, again.stdout,
         "sampling with the same seed is deterministic"
     );
+    // A checkpoint holding a tensor the model does not have (one of an earlier model) is
+    // refused, naming it — not sampled from half-loaded.
+    let ck = root.join("straight/checkpoints/step-000004/model.safetensors");
+    let mut tensors = candle_core::safetensors::load(&ck, &candle_core::Device::Cpu).unwrap();
+    tensors.insert(
+        "quovla.expert_prefix.layers.0.k_proj.weight".into(),
+        candle_core::Tensor::zeros(
+            (64, 256),
+            candle_core::DType::F32,
+            &candle_core::Device::Cpu,
+        )
+        .unwrap(),
+    );
+    candle_core::safetensors::save(&tensors, &ck).unwrap();
+    let refused = quovla(&[
+        "sample",
+        "--checkpoint",
+        &s(&root.join("straight")),
+        "--dataset",
+        &s(&data),
+    ]);
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert_eq!(refused.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("quovla.expert_prefix.layers.0.k_proj.weight") && err.contains("DESIGN §15"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&root).unwrap();
 }
 

@@ -366,6 +366,37 @@ impl Checkpoint {
             .map_err(|e| Error::format(&path, e.to_string()))
     }
 
+    /// Sets every parameter of `model` from the checkpoint: a parameter the file lacks, or a
+    /// tensor in it the model does not have (another config, or a checkpoint of an earlier
+    /// model), is an error naming it — never a silent partial load.
+    pub fn restore_model(&self, model: &quovla_model::QuoVla, device: &Device) -> Result<()> {
+        let tensors = self.load_model(device)?;
+        let source = self.dir.display().to_string();
+        if let Some(extra) = tensors.keys().filter(|n| !model.params().contains(n)).min() {
+            let hint = if extra.starts_with("quovla.expert_prefix.") {
+                " (a checkpoint from before quovla's expert read each VLM layer's keys/values as π0.5's does, DESIGN §15: retrain it)"
+            } else {
+                " (a different model config?)"
+            };
+            return Err(Error::param(
+                extra.as_str(),
+                format!("in the checkpoint {source} but not a parameter of this model{hint}"),
+            ));
+        }
+        for name in model
+            .params()
+            .names()
+            .map(str::to_string)
+            .collect::<Vec<_>>()
+        {
+            let t = tensors
+                .get(&name)
+                .ok_or_else(|| Error::param(&name, "missing from the checkpoint"))?;
+            model.params().set(&name, t, &source)?;
+        }
+        Ok(())
+    }
+
     /// The optimizer state for `params` (sorted by name), checked against them and the step.
     pub fn load_optimizer(&self, params: &[(String, Var)], options: AdamWOptions) -> Result<AdamW> {
         let path = self.dir.join(OPTIMIZER_FILE);

@@ -76,20 +76,7 @@ impl Policy {
         let config = ck.config.clone();
         let shape = checkpoint_shape(&ck, &config, state_norm.dims(), action_norm.dims())?;
         let model = QuoVla::new(model_config(&config, &shape)?, config.seed, device)?;
-        let tensors = ck.load_model(device)?;
-        for name in model
-            .params()
-            .names()
-            .map(str::to_string)
-            .collect::<Vec<_>>()
-        {
-            let t = tensors
-                .get(&name)
-                .ok_or_else(|| Error::param(&name, "missing from the checkpoint"))?;
-            model
-                .params()
-                .set(&name, t, &ck.dir.display().to_string())?;
-        }
+        ck.restore_model(&model, device)?;
         Ok(Policy {
             model,
             tokenizer: tokenizer(&config)?,

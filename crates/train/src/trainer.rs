@@ -235,19 +235,7 @@ pub fn train(
 
     let (mut optimizer, mut rngs, loader_state, mut step) = match &resume_from {
         Some(ck) => {
-            let tensors = ck.load_model(device)?;
-            for (name, _) in &params {
-                let t = tensors
-                    .get(name)
-                    .ok_or_else(|| Error::param(name, "missing from the checkpoint"))?;
-                model.params().set(name, t, &ck.dir.display().to_string())?;
-            }
-            if tensors.len() != params.len() {
-                return Err(Error::format(
-                    &ck.dir,
-                    "the checkpoint holds tensors this model does not have (a different config?)",
-                ));
-            }
+            ck.restore_model(&model, device)?;
             let opt = ck.load_optimizer(&params, adam_options.clone())?;
             (opt, ck.state.rngs.clone(), ck.state.loader, ck.state.step)
         }
