@@ -33,7 +33,7 @@ fn get<'a>(tensors: &'a HashMap<String, Tensor>, name: &str) -> Result<&'a Tenso
         .ok_or_else(|| ModelError::Input(format!("tensor `{name}` is missing")))
 }
 
-fn rows_u32(t: &Tensor, name: &str) -> Result<Vec<Vec<i64>>> {
+fn rows_i64(t: &Tensor, name: &str) -> Result<Vec<Vec<i64>>> {
     if t.rank() != 2 {
         return Err(ModelError::Input(format!(
             "`{name}` is {:?}, expected 2 dims",
@@ -63,14 +63,14 @@ pub fn run(
             )))
         }
     };
-    let masks = rows_u32(get(tensors, "image_masks")?, "image_masks")?;
+    let masks = rows_i64(get(tensors, "image_masks")?, "image_masks")?;
     if masks.len() != c || masks.iter().any(|m| m.len() != b) {
         return Err(ModelError::Input(format!(
             "`image_masks` must be [{c}, {b}] like the images"
         )));
     }
-    let ids = rows_u32(get(tensors, "token_ids")?, "token_ids")?;
-    let token_mask = rows_u32(get(tensors, "token_mask")?, "token_mask")?;
+    let ids = rows_i64(get(tensors, "token_ids")?, "token_ids")?;
+    let token_mask = rows_i64(get(tensors, "token_mask")?, "token_mask")?;
     if ids.len() != b || token_mask.len() != b {
         return Err(ModelError::Input(format!(
             "`token_ids` and `token_mask` must have {b} rows like the images"
