@@ -1,7 +1,8 @@
 //! How much each quotient route changes a fresh model's velocity, and what a training step
 //! costs with it (DESIGN §15 "The quotient route"): for `tiny` and a `pi05`-shaped model (the
 //! real widths, heads and head dims, fewer layers), random weights with every norm gain,
-//! bias and adaRMS modulation off its init (as a pretrained model's are), one batch; prints
+//! bias and adaRMS modulation off its init (as a pretrained model's are), the model bench's
+//! batch (two cameras, byte prompts); prints
 //! `‖v_q − v_r‖ / ‖v_r‖` at step 0 for `per_layer` and `final` (the block freshly
 //! initialized, the expert's prefix projections copied from the VLM's, as loading π0.5 does)
 //! and the seconds of one loss + backward.
@@ -14,12 +15,13 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use quovla_model::config::Init;
-use quovla_model::{
-    FlowNoise, ModelConfig, ObjectiveConfig, PrefixInput, PromptFormat, QuoVla, QuotientRoute, Rng,
-    Tokenizer, TrainInput,
-};
+use quovla_model::{ModelConfig, ObjectiveConfig, QuoVla, QuotientRoute, Rng};
 
 type BoxResult<T> = Result<T, Box<dyn std::error::Error>>;
+
+#[path = "../benches/common/batch.rs"]
+mod bench_batch;
+use bench_batch::batch;
 
 /// Every zero- or one-initialized parameter outside the quotient block gets `N(0, 0.2²)`
 /// added, so the model looks pretrained rather than fresh (a fresh expert ignores its prefix).
@@ -56,44 +58,6 @@ fn pretrained_like(config: ModelConfig, seed: u64) -> BoxResult<QuoVla> {
     Ok(m)
 }
 
-fn batch(model: &QuoVla, b: usize) -> BoxResult<(TrainInput, FlowNoise)> {
-    let c = model.config();
-    let d = Device::Cpu;
-    let s = c.vision.image_size;
-    let mut rng = Rng::new(11);
-    let image =
-        Tensor::from_vec(rng.normal_vec(b * 3 * s * s, 0.5), (b, 3, s, s), &d)?.clamp(-1.0, 1.0)?;
-    let tokens = (0..b)
-        .map(|i| {
-            Tokenizer::Bytes.encode(
-                &format!("pick up the cube {i}"),
-                None,
-                PromptFormat::Plain,
-                24,
-            )
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    let actions = Tensor::from_vec(
-        rng.normal_vec(b * c.horizon * c.action_dim, 0.5),
-        (b, c.horizon, c.action_dim),
-        &d,
-    )?;
-    let flow = FlowNoise::draw(&mut rng, b, c.horizon, c.action_dim, &d)?;
-    Ok((
-        TrainInput {
-            prefix: PrefixInput {
-                images: vec![image],
-                image_masks: vec![vec![true; b]],
-                tokens,
-                state: None,
-            },
-            actions,
-            real_action_dims: c.action_dim,
-        },
-        flow,
-    ))
-}
-
 fn norm(t: &Tensor) -> BoxResult<f32> {
     Ok(t.sqr()?.sum_all()?.sqrt()?.to_scalar::<f32>()?)
 }
@@ -113,6 +77,7 @@ fn main() -> BoxResult<()> {
     pi05.vlm.layers = layers;
     pi05.expert.layers = layers;
     pi05.vocab = 512;
+    pi05.max_token_len = 48;
     println!("config\troute\trel_perturbation\tquant_error\tstep_s");
     for (base, b) in [(ModelConfig::tiny(), 8), (pi05, 1)] {
         for route in [QuotientRoute::PerLayer, QuotientRoute::Final] {

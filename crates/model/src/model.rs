@@ -486,19 +486,23 @@ impl QuoVla {
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let eps = self.config.rms_eps;
         let h = ops::gemma_rms_norm(x, self.p(&format!("{l}.input_layernorm.weight"))?, eps)?;
-        let k = ops::apply_rope(
-            &ops::split_heads(
-                &self.lin(&h, &format!("{l}.self_attn.k_proj"), false)?,
-                g.kv_heads,
-            )?,
-            cos,
-            sin,
-        )?;
-        let v = ops::split_heads(
-            &self.lin(&h, &format!("{l}.self_attn.v_proj"), false)?,
-            g.kv_heads,
-        )?;
+        let (k, v) = self.kv_projection(&h, &format!("{l}.self_attn"), g.kv_heads, cos, sin)?;
         Ok((h, k, v))
+    }
+
+    /// `h`'s keys (with RoPE) and values by the `{p}.k_proj` and `{p}.v_proj` matrices.
+    fn kv_projection(
+        &self,
+        h: &Tensor,
+        p: &str,
+        kv_heads: usize,
+        cos: &Tensor,
+        sin: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let k = ops::split_heads(&self.lin(h, &format!("{p}.k_proj"), false)?, kv_heads)?;
+        let k = ops::apply_rope(&k, cos, sin)?;
+        let v = ops::split_heads(&self.lin(h, &format!("{p}.v_proj"), false)?, kv_heads)?;
+        Ok((k, v))
     }
 
     /// One VLM layer: `(output, keys with RoPE, values)`.
@@ -620,16 +624,7 @@ impl QuoVla {
                 error = stats.relative_error;
                 for i in 0..e.layers {
                     let p = format!("quovla.expert_prefix.layers.{i}");
-                    let k = ops::split_heads(
-                        &self.lin(&h_tilde, &format!("{p}.k_proj"), false)?,
-                        e.kv_heads,
-                    )?;
-                    let k = ops::apply_rope(&k, &cos, &sin)?;
-                    let v = ops::split_heads(
-                        &self.lin(&h_tilde, &format!("{p}.v_proj"), false)?,
-                        e.kv_heads,
-                    )?;
-                    kv.push((k, v));
+                    kv.push(self.kv_projection(&h_tilde, &p, e.kv_heads, &cos, &sin)?);
                 }
             }
         }

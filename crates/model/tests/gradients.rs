@@ -149,6 +149,17 @@ fn every_parameter_learns_under_each_ablation() {
     assert_every_parameter_learns(&perturbed(ModelConfig::tiny()), &no_dual);
 }
 
+/// The parameter `name` of `model`.
+fn var(model: &QuoVla, name: &str) -> candle_core::Var {
+    model
+        .params()
+        .vars()
+        .into_iter()
+        .find(|(n, _)| n == name)
+        .unwrap()
+        .1
+}
+
 /// The objective on the batch's 7 real dims with `v_r` replaced by a plain tensor of its
 /// values (no graph at all).
 fn hinge_against_a_plain_copy(
@@ -462,13 +473,7 @@ fn no_dual_branch_and_no_constraint_are_different_ablations() {
     });
     assert_ne!(l_dual, l_constraint, "L_q vs L_q + L_r");
     let name = "paligemma_with_expert.gemma_expert.model.layers.0.mlp.up_proj.weight";
-    let var = model
-        .params()
-        .vars()
-        .into_iter()
-        .find(|(n, _)| n == name)
-        .unwrap()
-        .1;
+    let var = var(&model, name);
     let d = max_abs_diff(
         g_dual.get(var.as_tensor()).unwrap(),
         g_constraint.get(var.as_tensor()).unwrap(),
@@ -492,13 +497,7 @@ fn the_standard_ste_changes_the_vlm_update_direction_not_only_its_scale() {
         let grads = out.loss.backward().unwrap();
         let name =
             "paligemma_with_expert.paligemma.model.language_model.layers.0.mlp.up_proj.weight";
-        let var = model
-            .params()
-            .vars()
-            .into_iter()
-            .find(|(n, _)| n == name)
-            .unwrap()
-            .1;
+        let var = var(&model, name);
         let g = grads.get(var.as_tensor()).unwrap();
         let norm = g.sqr().unwrap().sum_all().unwrap().sqrt().unwrap();
         g.broadcast_div(&norm).unwrap()
