@@ -15,7 +15,6 @@ pub mod config;
 pub mod error;
 pub mod forward;
 pub mod fused;
-pub mod fused_gemm;
 pub mod model;
 pub mod objective;
 pub mod ops;
@@ -32,4 +31,9 @@ pub use model::{
     StepOutput, TrainInput,
 };
 pub use params::Params;
+
+/// The matrix-product ops' earlier home, kept as an alias of [`fused`] while other code still
+/// names it (`threads.rs`'s docs).
+#[doc(hidden)]
+pub use fused as fused_gemm;
 pub use tokenizer::{PromptFormat, Tokenizer, Tokens};

@@ -11,7 +11,7 @@
 
 use candle_core::{DType, Device, Result, Tensor, D};
 
-use crate::{fused, fused_gemm};
+use crate::fused;
 
 /// `x · Wᵀ + b` for `x [.., in]`, `w [out, in]` (PyTorch's layout), `b [out]`.
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
@@ -21,7 +21,7 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
         && w.rank() == 2
         && b.is_none_or(|b| fused::applies(b) && b.rank() == 1)
     {
-        return fused_gemm::linear(x, w, b);
+        return fused::linear(x, w, b);
     }
     linear_composed(x, w, b)
 }
@@ -56,7 +56,7 @@ pub fn gated_gelu(x: &Tensor, w_gate: &Tensor, w_up: &Tensor) -> Result<Tensor> 
         && w_gate.rank() == 2
         && w_gate.dims() == w_up.dims()
     {
-        return fused_gemm::gated_gelu(x, w_gate, w_up);
+        return fused::gated_gelu(x, w_gate, w_up);
     }
     gated_gelu_composed(x, w_gate, w_up)
 }
@@ -293,7 +293,7 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> R
             .iter()
             .all(|t| fused::applies(t) && t.elem_count() > 0)
     {
-        return fused_gemm::attention(q, k, v, mask);
+        return fused::attention(q, k, v, mask);
     }
     attention_composed(q, k, v, mask)
 }

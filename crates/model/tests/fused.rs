@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used)]
 
 use candle_core::{Device, Tensor, Var, D};
-use quovla_model::{fused, fused_gemm, ops, Rng};
+use quovla_model::{fused, ops, Rng};
 
 type Op = fn(&Tensor) -> candle_core::Result<Tensor>;
 
@@ -319,7 +319,7 @@ fn linear_matches_composed_with_and_without_bias() {
             check_all(
                 &name,
                 &inputs,
-                &|t| fused_gemm::linear(&t[0], &t[1], t.get(2)).unwrap(),
+                &|t| fused::linear(&t[0], &t[1], t.get(2)).unwrap(),
                 &|t| ops::linear_composed(&t[0], &t[1], t.get(2)).unwrap(),
             );
         }
@@ -327,7 +327,7 @@ fn linear_matches_composed_with_and_without_bias() {
     // A transposed (non-contiguous) input takes the same path through a copy.
     let x = random(&mut rng, &[7, 6]).t().unwrap();
     let w = random(&mut rng, &[5, 7]);
-    let a = fused_gemm::linear(&x, &w, None).unwrap();
+    let a = fused::linear(&x, &w, None).unwrap();
     let b = ops::linear_composed(&x, &w, None).unwrap();
     assert!(max_rel_diff(&a, &b) < 1e-5);
 }
@@ -376,7 +376,7 @@ fn attention_matches_composed_grouped_masked_and_unmasked() {
             check_all(
                 &name,
                 &[q.clone(), k.clone(), v.clone()],
-                &|t| fused_gemm::attention(&t[0], &t[1], &t[2], m).unwrap(),
+                &|t| fused::attention(&t[0], &t[1], &t[2], m).unwrap(),
                 &|t| ops::attention_composed(&t[0], &t[1], &t[2], m).unwrap(),
             );
         }
@@ -421,7 +421,7 @@ fn gated_gelu_matches_composed() {
         check_all(
             &format!("gated gelu {x_dims:?}"),
             &[x, wg, wu],
-            &|t| fused_gemm::gated_gelu(&t[0], &t[1], &t[2]).unwrap(),
+            &|t| fused::gated_gelu(&t[0], &t[1], &t[2]).unwrap(),
             &|t| ops::gated_gelu_composed(&t[0], &t[1], &t[2]).unwrap(),
         );
     }
