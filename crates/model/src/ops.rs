@@ -185,7 +185,7 @@ pub fn rope_tables(
         .map(|i| 1.0 / theta.powf(2.0 * i as f64 / head_dim as f64))
         .collect();
     // Each distinct position's angles once: a batch repeats the same few hundred positions
-    // in every sample, and sin/cos in f64 had been 4 % of a step's main thread.
+    // in every sample, and sin/cos in f64 per token are costly (bench/README.md).
     let (lo, hi) = positions
         .iter()
         .flatten()

@@ -1,10 +1,10 @@
 //! `e^x` in f32 without a libm call, the exponential inside GELU, softmax and attention.
 
-/// `e^x` in f32 without a libm call, so the loops calling it vectorize: `x = n·ln 2 + r`
+/// `e^x` in f32 without a libm call, so the loops calling it (softmax, GELU, attention)
+/// vectorize where libm's scalar `expf` kept them from it (bench/README.md): `x = n·ln 2 + r`
 /// with `|r| ≤ ln 2 / 2`, Cephes' degree-6 polynomial for `e^r` (relative error ≈ 2·10⁻⁷,
 /// like libm's `expf` to within a couple of ulp), and `2^n` built from its exponent bits.
 /// Branch-free: 0 below −87.3 (where `2^n` would be subnormal), +∞ above 88.0, NaN stays NaN.
-/// Softmax and GELU spent most of their time in `expf` (5 % and 4 % of a `tiny` step).
 #[inline]
 pub fn exp_f32(x: f32) -> f32 {
     const LO: f32 = -87.336_55;

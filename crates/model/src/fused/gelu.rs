@@ -9,8 +9,9 @@ use super::rows::{binary_fwd, unary_fwd, PAR_ELEMENTS};
 const GELU_K: f32 = 0.797_884_6; // sqrt(2/π)
 const GELU_C: f32 = 0.044_715;
 
-/// `tanh(u)` as `1 − 2 / (e^(2u) + 1)`: libm's `tanhf` costs several times `expf`, and the
-/// absolute error here (≤ 2·10⁻⁷) is below what GELU's `0.5·x·(1 + t)` can show in f32.
+/// `tanh(u)` as `1 − 2 / (e^(2u) + 1)`, on [`exp_f32`] rather than libm's slower `tanhf`
+/// (bench/README.md); the absolute error here (≤ 2·10⁻⁷) is below what GELU's
+/// `0.5·x·(1 + t)` can show in f32.
 /// Saturates to ±1 without NaN (e^(2u) = ∞ gives 1, 0 gives −1).
 #[inline]
 fn tanh_via_exp(u: f32) -> f32 {

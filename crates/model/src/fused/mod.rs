@@ -13,11 +13,11 @@
 //! Composed from candle ops, a linear layer over `[B, L, in]` is five nodes (reshape,
 //! transpose of W, matmul, bias, reshape back) and attention a dozen (head reshapes, QKᵀ,
 //! scale, mask, softmax, ·V, transposes). candle's backward allocates a zeroed gradient
-//! for every node and adds each contribution into it, single-threaded: on the `tiny`
-//! preset that accumulation was about a third of the main thread's time. Here each op is
-//! one node; its intermediates (the attention probabilities) live inside the op, and the
-//! products run on the `gemm` crate candle itself uses, in parallel over independent
-//! (batch, head) problems on rayon's pool, the same pool candle's matrix products use.
+//! for every node and adds each contribution into it, single-threaded, so the cost grows
+//! with the node count (bench/README.md). Here each op is one node; its intermediates (the
+//! attention probabilities) live inside the op, and the products run on the `gemm` crate
+//! candle itself uses, in parallel over independent (batch, head) problems on rayon's pool,
+//! the same pool candle's matrix products use.
 //!
 //! The composed forms in [`crate::ops`] stay the definition: they serve every other device
 //! and dtype, and the tests hold the two paths to the same values and gradients.

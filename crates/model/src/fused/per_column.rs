@@ -7,9 +7,8 @@ use rayon::prelude::*;
 use super::rows::{last_dim, rows_map, slice, PAR_ELEMENTS};
 
 /// `y = x + b` for `x [.., C]` and `b [C]`. candle's `broadcast_add` backward reduces the
-/// gradient to `b`'s shape with a strided single-threaded sum over every leading dim, the
-/// largest part of the reductions in a `tiny` step; here the bias gradient is a column sum
-/// over row blocks.
+/// gradient to `b`'s shape with a strided single-threaded sum over every leading dim
+/// (bench/README.md); here the bias gradient is a column sum over row blocks.
 struct AddBias;
 
 /// `y[r, c] = f(x[r, c], v[c])` for `x [.., C]` and a per-column vector `v [C]` (a bias, a

@@ -10,7 +10,7 @@ use rayon::prelude::*;
 pub(super) const PAR_ELEMENTS: usize = 1 << 14;
 
 /// `n` zeros, written in parallel when `n` is large: the kernels' outputs are allocated on
-/// the calling thread, and one thread's memset was a sixth of the main thread's time.
+/// the calling thread, and zeroing them there leaves the other cores idle (bench/README.md).
 pub(super) fn zeroed(n: usize) -> Vec<f32> {
     if n < PAR_ELEMENTS {
         return vec![0f32; n];
