@@ -240,6 +240,18 @@ pub enum EpisodeError {
         /// The log.
         path: PathBuf,
     },
+    /// An invariant of the extraction itself broke: a bug in quovla, not a problem of the log
+    /// or the config (reported as an error rather than a panic, DESIGN §2).
+    #[error(
+        "{path}: internal error in episode extraction ({what}); this is a quovla bug, not damage \
+         in the log: please report it"
+    )]
+    Internal {
+        /// The log being extracted when it happened.
+        path: PathBuf,
+        /// Which invariant broke.
+        what: &'static str,
+    },
 }
 
 /// `0.412 s`, for ages and bounds in messages.
