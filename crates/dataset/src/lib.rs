@@ -72,5 +72,5 @@ pub use spec::{
     CameraFeature, DatasetSpec, Episode, ImageFormat, VectorFeature, WriteOptions, ACTION_KEY,
     IMAGE_KEY_PREFIX, STATE_KEY,
 };
-pub use validate::{validate, DatasetKind, Finding, Report, Severity, ValidateOptions};
+pub use validate::{validate, Check, DatasetKind, Finding, Report, Severity, ValidateOptions};
 pub use writer::{DatasetSummary, DatasetWriter, EpisodeIndex};

@@ -102,7 +102,7 @@ fn a_lerobot_dataset_gets_exact_stats() {
     // Validating it now finds no stats differences at all.
     let report = validate(&root, &ValidateOptions::default());
     assert_eq!(
-        report.of_check("stats").count(),
+        report.of_check(Check::Stats).count(),
         0,
         "{:#?}",
         report.findings

@@ -26,7 +26,7 @@ fn errors(r: &Report) -> Vec<&Finding> {
 
 /// The first error of `check`, asserting where it is.
 #[track_caller]
-fn assert_error_at(r: &Report, check: &str, feature: &str, episode: u64, frame: u64) {
+fn assert_error_at(r: &Report, check: Check, feature: &str, episode: u64, frame: u64) {
     let f = r
         .findings
         .iter()
@@ -93,7 +93,7 @@ fn lerobots_own_dataset_has_no_errors_and_warns_about_estimated_quantiles() {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot_v30_images");
     let r = check(&fixture);
     assert_eq!(r.errors, 0, "{:#?}", r.findings);
-    let q: Vec<&Finding> = r.of_check("stats").collect();
+    let q: Vec<&Finding> = r.of_check(Check::Stats).collect();
     assert!(
         q.iter().any(|f| f.feature.as_deref() == Some(STATE_KEY)
             && f.severity == Severity::Warning
@@ -115,11 +115,11 @@ fn nan_in_state_is_found() {
         }
     });
     let r = check(&root);
-    assert_error_at(&r, "non_finite", STATE_KEY, 1, 2);
+    assert_error_at(&r, Check::NonFinite, STATE_KEY, 1, 2);
     assert!(errors(&r)[0].message.contains("dimension 3"), "{r:#?}");
     // Its stats cannot be compared, and the report says so.
     assert!(r
-        .of_check("stats")
+        .of_check(Check::Stats)
         .any(|f| f.severity == Severity::Info && f.feature.as_deref() == Some(STATE_KEY)));
     assert_eq!(r.errors, 1, "{:#?}", r.findings);
 }
@@ -137,8 +137,8 @@ fn a_gap_in_index_is_found() {
         }
     });
     let r = check(&root);
-    assert_error_at(&r, "ids", "index", 1, 1);
-    let first = r.of_check("ids").next().unwrap();
+    assert_error_at(&r, Check::Ids, "index", 1, 1);
+    let first = r.of_check(Check::Ids).next().unwrap();
     assert!(
         first.message.contains("index is 7, expected 6"),
         "{first:#?}"
@@ -146,11 +146,11 @@ fn a_gap_in_index_is_found() {
     // Later frames of the episode are counted, not listed; episode 2 gets its own finding.
     assert!(first.message.contains("and 1 more frame"), "{first:#?}");
     assert!(r
-        .of_check("ids")
+        .of_check(Check::Ids)
         .any(|f| f.episode == Some(2) && f.frame == Some(0)));
     // The stored index stats no longer match the data.
     assert!(r
-        .of_check("stats")
+        .of_check(Check::Stats)
         .any(|f| f.severity == Severity::Error && f.feature.as_deref() == Some("index")));
 }
 
@@ -165,9 +165,9 @@ fn wrong_episode_and_frame_ids_are_found() {
         _ => c.clone(),
     });
     let r = check(&root);
-    assert_error_at(&r, "ids", "frame_index", 0, 3);
+    assert_error_at(&r, Check::Ids, "frame_index", 0, 3);
     let f = |feature: &str| {
-        r.of_check("ids")
+        r.of_check(Check::Ids)
             .find(|f| f.feature.as_deref() == Some(feature))
             .map(|f| (f.episode, f.frame))
     };
@@ -216,9 +216,9 @@ fn a_broken_png_is_found() {
         }
     });
     let r = check(&root);
-    assert_error_at(&r, "images", CAM, 2, 1);
+    assert_error_at(&r, Check::Images, CAM, 2, 1);
     assert!(r
-        .of_check("stats")
+        .of_check(Check::Stats)
         .any(|f| f.severity == Severity::Info && f.feature.as_deref() == Some(CAM)));
 }
 
@@ -259,7 +259,7 @@ fn an_undecodable_frame_outside_the_sample_needs_deep() {
             ..Default::default()
         },
     );
-    assert_error_at(&deep, "images", CAM, 0, frame as u64);
+    assert_error_at(&deep, Check::Images, CAM, 0, frame as u64);
     assert!(errors(&deep)[0].message.contains("does not decode"));
 }
 
@@ -276,7 +276,7 @@ fn timestamps_off_the_grid_are_found() {
         }
     });
     let r = check(&root);
-    assert_error_at(&r, "timestamps", "timestamp", 2, 3);
+    assert_error_at(&r, Check::Timestamps, "timestamp", 2, 3);
     assert!(errors(&r)[0].message.contains("expected 1/fps"), "{r:#?}");
     // Within the documented tolerance (1e-4 s): fine.
     let root2 = tmp.path().join("jitter");
@@ -288,7 +288,7 @@ fn timestamps_off_the_grid_are_found() {
             c.clone()
         }
     });
-    assert_eq!(check(&root2).of_check("timestamps").count(), 0);
+    assert_eq!(check(&root2).of_check(Check::Timestamps).count(), 0);
 }
 
 #[test]
@@ -303,7 +303,7 @@ fn episode_table_damage_is_found() {
     });
     let r = check(&root);
     let e = r
-        .of_check("episodes")
+        .of_check(Check::Episodes)
         .find(|f| f.feature.as_deref() == Some("dataset_from_index"))
         .unwrap();
     assert_eq!(e.episode, Some(2));
@@ -325,7 +325,7 @@ fn degenerate_dims_are_warnings() {
     w.finish().unwrap();
     let r = check(&root);
     assert_eq!(r.errors, 0, "{:#?}", r.findings);
-    let d: Vec<&Finding> = r.of_check("degenerate").collect();
+    let d: Vec<&Finding> = r.of_check(Check::Degenerate).collect();
     assert_eq!(d.len(), 1, "{d:#?}");
     assert_eq!(d[0].severity, Severity::Warning);
     assert_eq!(d[0].feature.as_deref(), Some(ACTION_KEY));
@@ -338,7 +338,7 @@ fn not_a_dataset_is_an_error() {
     let r = check(tmp.path());
     assert_eq!(r.kind, None);
     assert_eq!(r.errors, 1);
-    assert_eq!(r.findings[0].check, "layout");
+    assert_eq!(r.findings[0].check, Check::Layout);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -428,7 +428,7 @@ fn a_chunk_row_whose_actions_do_not_match_is_found() {
     });
     // Against the source frames.
     let r = check(&c.chunks);
-    assert_error_at(&r, "actions", "actions", e, 1);
+    assert_error_at(&r, Check::Actions, "actions", e, 1);
     assert!(
         errors(&r)[0].message.contains("step 2 dimension 3"),
         "{r:#?}"
@@ -439,9 +439,9 @@ fn a_chunk_row_whose_actions_do_not_match_is_found() {
     std::fs::rename(&c.frames, &moved).unwrap();
     let r = check(&c.chunks);
     assert!(r
-        .of_check("source")
+        .of_check(Check::Source)
         .any(|f| f.severity == Severity::Warning));
-    assert_error_at(&r, "actions", "actions", e, 1);
+    assert_error_at(&r, Check::Actions, "actions", e, 1);
     assert!(errors(&r)[0].message.contains("step 2"), "{r:#?}");
     // --source points at it again.
     let r = validate(
@@ -451,7 +451,7 @@ fn a_chunk_row_whose_actions_do_not_match_is_found() {
             ..Default::default()
         },
     );
-    assert_error_at(&r, "actions", "actions", e, 1);
+    assert_error_at(&r, Check::Actions, "actions", e, 1);
     assert_eq!(r.warnings, 0, "{:#?}", r.findings);
 }
 
@@ -470,7 +470,7 @@ fn a_damaged_own_action_is_blamed_on_its_row_without_the_source() {
     });
     std::fs::remove_dir_all(&c.frames).unwrap();
     let r = check(&c.chunks);
-    let a: Vec<&Finding> = r.of_check("actions").collect();
+    let a: Vec<&Finding> = r.of_check(Check::Actions).collect();
     assert!(a.iter().all(|f| f.episode == Some(e)), "{a:#?}");
     // Frame 1's action appears in rows 0 (step 1) and 1 (step 0) only: one against one, so
     // the report names the row whose window disagrees with frame 1's own step 0.
@@ -514,7 +514,7 @@ fn a_wrong_pad_mask_is_found() {
         }
     });
     let r = check(&c.chunks);
-    assert_error_at(&r, "pad_mask", "action_is_pad", e, 2);
+    assert_error_at(&r, Check::PadMask, "action_is_pad", e, 2);
 }
 
 #[test]
@@ -528,8 +528,8 @@ fn a_chunk_state_gap_and_tampered_norm_stats_are_found() {
         _ => col.clone(),
     });
     let r = check(&c.chunks);
-    assert_error_at(&r, "padding", "state", e, 1);
-    assert_error_at(&r, "ids", "index", e, 1);
+    assert_error_at(&r, Check::Padding, "state", e, 1);
+    assert_error_at(&r, Check::Ids, "index", e, 1);
     // norm_stats.json no longer matches the checksum recorded in chunk_info.json.
     let ns = c.chunks.join("meta/norm_stats.json");
     let mut bytes = std::fs::read(&ns).unwrap();
@@ -537,7 +537,7 @@ fn a_chunk_state_gap_and_tampered_norm_stats_are_found() {
     std::fs::write(&ns, bytes).unwrap();
     let r = check(&c.chunks);
     assert!(
-        r.of_check("norm_stats")
+        r.of_check(Check::NormStats)
             .any(|f| f.severity == Severity::Error && f.message.contains("sha256")),
         "{:#?}",
         r.findings
@@ -552,7 +552,8 @@ fn a_split_that_breaks_the_rule_is_found() {
     });
     let r = check(&c.chunks);
     assert!(
-        r.of_check("split").any(|f| f.severity == Severity::Error),
+        r.of_check(Check::Split)
+            .any(|f| f.severity == Severity::Error),
         "{:#?}",
         r.findings
     );
