@@ -2,6 +2,8 @@
 
 use std::collections::HashMap;
 
+use quovla_testkit::TempDir;
+
 use super::util::schema;
 use crate::{
     ArrayKind, DefinitionError, Dialect, FieldType, MsgPath, PathError, PathType, Primitive, Schema,
@@ -529,38 +531,10 @@ fn resolver_supplies_missing_types_and_empty_root() {
     assert!(s.root().fields().is_empty());
 }
 
-/// A unique scratch directory under the system temp dir, removed on drop.
-struct TempDir(std::path::PathBuf);
-
-impl TempDir {
-    fn new(tag: &str) -> TempDir {
-        static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-        let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let p =
-            std::env::temp_dir().join(format!("quovla-rosmsg-{tag}-{}-{n}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&p);
-        std::fs::create_dir_all(&p).unwrap_or_else(|e| panic!("{e}"));
-        TempDir(p)
-    }
-    fn write(&self, rel: &str, text: &str) {
-        let p = self.0.join(rel);
-        if let Some(parent) = p.parent() {
-            std::fs::create_dir_all(parent).unwrap_or_else(|e| panic!("{e}"));
-        }
-        std::fs::write(p, text).unwrap_or_else(|e| panic!("{e}"));
-    }
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
 #[test]
 fn msg_path_lookup() {
-    let a = TempDir::new("a");
-    let b = TempDir::new("b");
+    let a = TempDir::new("rosmsg-a");
+    let b = TempDir::new("rosmsg-b");
     a.write(
         "sensor_msgs/msg/JointState.msg",
         "std_msgs/Header header\nfloat64[] position\n",
@@ -577,7 +551,7 @@ fn msg_path_lookup() {
     b.write("1/2/3/4/5/6/deep_pkg/msg/Deep.msg", "int32 x\n");
     // 6 levels down is found.
     b.write("1/2/3/4/5/ok_pkg/msg/Ok.msg", "int32 y\n");
-    let path = MsgPath::new([a.0.clone(), b.0.clone()]);
+    let path = MsgPath::new([a.path().to_path_buf(), b.path().to_path_buf()]);
     assert_eq!(path.dirs().len(), 2);
     assert!(path.find("sensor_msgs/msg/JointState").is_some());
     assert!(path.find("std_msgs/Header").is_some());

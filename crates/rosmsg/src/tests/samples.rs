@@ -1,7 +1,7 @@
 //! The real sample logs under `shared/samples/` (read in place, never copied): every
 //! message of the uncompressed MCAP files and ROS1 bag decodes, consumes its payload, and
 //! serializes; selected values match what Python `rosbags` reads. Skipped, with a note,
-//! only when the samples folder is absent.
+//! only when the samples folder is absent and `CI` is not set (under CI that fails).
 //!
 //! The container walkers here are minimal test scaffolding (uncompressed chunks only); the
 //! real readers live in `quovla-logs`.
@@ -11,17 +11,10 @@ use std::path::PathBuf;
 
 use crate::{Dialect, Schema, Value, WireEncoding};
 
+/// The shared samples folder; `None` (with a note) where this checkout has none, a failure
+/// under CI (quovla_testkit::prerequisite).
 fn samples_dir() -> Option<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/samples");
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        eprintln!(
-            "note: {} is absent; skipping sample-log tests",
-            dir.display()
-        );
-        None
-    }
+    quovla_testkit::samples()
 }
 
 fn read(path: &PathBuf) -> Vec<u8> {

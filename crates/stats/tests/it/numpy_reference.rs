@@ -12,27 +12,11 @@ use std::process::Command;
 use quovla_stats::{Pass1, Pass2, Stats, StatsError};
 use serde_json::Value;
 
-fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-/// Runs the generator into a fresh temp dir; `None` (with a note) when the venv is missing
-/// outside CI. In CI a missing venv is a failure: the comparison must run there.
+/// Runs the generator into a fresh temp dir; `None` (with a note) when the venv with numpy
+/// is missing outside CI. In CI a missing venv is a failure: the comparison must run there
+/// (quovla_testkit::prerequisite).
 fn generate() -> Option<PathBuf> {
-    let python = repo_root().join(".venv/bin/python");
-    let in_ci = std::env::var_os("CI").is_some();
-    if !python.exists() {
-        assert!(
-            !in_ci,
-            "CI is set but {} is missing: the numpy comparison cannot run",
-            python.display()
-        );
-        eprintln!(
-            "note: {} not found; skipping the numpy comparison (set up the venv: make venv)",
-            python.display()
-        );
-        return None;
-    }
+    let python = quovla_testkit::venv_python(&["numpy"])?;
     let dir = std::env::temp_dir().join(format!("quovla-stats-numpy-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/numpy_reference.py");

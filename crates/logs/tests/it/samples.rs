@@ -5,16 +5,12 @@
 #![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
+/// The shared samples folder (with `expected.json`), or `None` with a note (a failure under
+/// CI).
 fn samples_dir() -> Option<PathBuf> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/samples");
-    if dir.join("expected.json").is_file() {
-        Some(dir)
-    } else {
-        eprintln!("note: {} not present; sample tests skipped", dir.display());
-        None
-    }
+    quovla_testkit::samples()
 }
 
 /// ROS1 bags name types `pkg/Type`; the Python readers report `pkg/msg/Type`.
@@ -157,21 +153,20 @@ fn messages_come_out_in_log_time_order() {
 fn wal_mode_db3_is_opened_without_writing_beside_it() {
     let Some(dir) = samples_dir() else { return };
     let source = dir.join("rosbag2/rosbag2_py/test/resources/sqlite3/talker");
-    let temp = std::env::temp_dir().join(format!("quovla-wal-{}", std::process::id()));
-    std::fs::create_dir_all(&temp).unwrap();
+    let tmp = quovla_testkit::TempDir::new("logs-wal");
+    let temp = tmp.path();
     for f in ["metadata.yaml", "talker.db3"] {
         std::fs::copy(source.join(f), temp.join(f)).unwrap();
     }
-    let log = quovla_logs::open(&temp).unwrap();
+    let log = quovla_logs::open(temp).unwrap();
     let summary = quovla_logs::summarize(&log).unwrap();
     assert_eq!(summary.message_count, 20);
     drop(log);
-    let mut names: Vec<String> = std::fs::read_dir(&temp)
+    let mut names: Vec<String> = std::fs::read_dir(temp)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
     names.sort();
-    std::fs::remove_dir_all(&temp).unwrap();
     assert_eq!(
         names,
         ["metadata.yaml", "talker.db3"],

@@ -9,13 +9,11 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use quovla_logs::{Log, MemorySource, OpenOptions};
+use quovla_testkit::TempDir;
 
+/// The shared samples folder, or `None` with a note (a failure under CI).
 fn samples() -> Option<PathBuf> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/samples");
-    dir.is_dir().then_some(dir).or_else(|| {
-        eprintln!("note: shared samples absent; damage tests on samples skipped");
-        None
-    })
+    quovla_testkit::samples()
 }
 
 /// xorshift64*: deterministic, no dependency.
@@ -170,13 +168,6 @@ fn mcap_without_summary_or_with_broken_summary_still_reads() {
     assert_eq!(n, 826);
 }
 
-fn temp_dir(tag: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("quovla-damage-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
 fn open_and_read(path: &Path) -> Result<u64, String> {
     let log = quovla_logs::open(path).map_err(|e| e.to_string())?;
     let summary = quovla_logs::summarize(&log).map_err(|e| e.to_string())?;
@@ -188,7 +179,8 @@ fn open_and_read(path: &Path) -> Result<u64, String> {
 
 #[test]
 fn empty_and_garbage_files_are_clear_errors() {
-    let dir = temp_dir("garbage");
+    let tmp = TempDir::new("damage-garbage");
+    let dir = tmp.path();
     let mut rng = Rng(7);
     let garbage: Vec<u8> = (0..4096).map(|_| rng.next() as u8).collect();
     for ext in ["mcap", "bag", "db3"] {
@@ -213,14 +205,14 @@ fn empty_and_garbage_files_are_clear_errors() {
         std::fs::write(&path, &bytes).unwrap();
         assert!(open_and_read(&path).is_err());
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn broken_bag_folders_are_clear_errors() {
     let Some(samples) = samples() else { return };
     let source = samples.join("rosbag2/rosbag2_tests/resources/sqlite3/cdr_test");
-    let dir = temp_dir("folders");
+    let tmp = TempDir::new("damage-folders");
+    let dir = tmp.path();
     let bag = dir.join("bag");
     std::fs::create_dir_all(&bag).unwrap();
     std::fs::copy(source.join("cdr_test_0.db3"), bag.join("cdr_test_0.db3")).unwrap();
@@ -263,7 +255,6 @@ fn broken_bag_folders_are_clear_errors() {
             assert!(n <= 7, "cut at {cut}: {n} messages");
         }
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Split bags (`_0`, `_1`, …) read as one stream, topics unified across files, in time order
@@ -271,7 +262,8 @@ fn broken_bag_folders_are_clear_errors() {
 #[test]
 fn split_bags_merge_into_one_stream() {
     let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/ros2");
-    let dir = temp_dir("split");
+    let tmp = TempDir::new("damage-split");
+    let dir = tmp.path();
     let bag = dir.join("split");
     std::fs::create_dir_all(&bag).unwrap();
     // Episode 1 is later than episode 0; list it first to check ordering does not trust it.
@@ -303,5 +295,4 @@ fn split_bags_merge_into_one_stream() {
         assert!(m.log_time_ns >= last);
         last = m.log_time_ns;
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -18,18 +18,10 @@ const FILES: [&str; 5] = [
     "no-messages.bag",
 ];
 
-/// The sample folder, or `None` (with a note) where this checkout has none.
+/// The sample folder, or `None` (with a note) where this checkout has none; under CI a
+/// missing folder fails (quovla_testkit::prerequisite).
 fn samples() -> Option<PathBuf> {
-    let dir = Path::new(SAMPLES).join("rosbag.js");
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        eprintln!(
-            "note: {} is absent; sample bag tests skipped",
-            dir.display()
-        );
-        None
-    }
+    quovla_testkit::sample("rosbag.js")
 }
 
 fn read(dir: &Path, name: &str) -> Vec<u8> {
