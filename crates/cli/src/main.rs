@@ -15,6 +15,7 @@ mod convert;
 mod forward_cmd;
 mod inspect;
 mod objective_cmd;
+mod process;
 mod serve_cmd;
 mod stats_cmd;
 mod timefmt;

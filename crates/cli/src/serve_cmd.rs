@@ -51,9 +51,9 @@ pub struct ServeArgs {
 
 /// Serves until interrupted; exit 0 after a clean shutdown.
 pub fn run(args: &ServeArgs) -> anyhow::Result<ExitCode> {
-    quovla_model::threads::share_one_pool();
+    crate::process::share_one_pool();
     // A steady resident set: freed tensor memory stays in the process (as in `quovla train`).
-    quovla_model::allocator::keep_freed_memory();
+    crate::process::keep_freed_memory();
     let device = crate::train_cmd::device(&args.device)?;
     let policy = Policy::load(&args.checkpoint, &device)
         .with_context(|| format!("loading {}", args.checkpoint.display()))?;

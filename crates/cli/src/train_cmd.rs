@@ -87,9 +87,9 @@ fn cuda(ordinal: usize) -> anyhow::Result<Device> {
 /// Runs `quovla train`.
 pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
     // Each step frees and reallocates the same tensors: keep the memory (12–15 % a step).
-    quovla_model::allocator::keep_freed_memory();
+    crate::process::keep_freed_memory();
     // One pool of worker threads, not two spinning against each other (15 % a step).
-    quovla_model::threads::share_one_pool();
+    crate::process::share_one_pool();
     let config = TrainConfig::load(&args.config)?;
     let options = TrainOptions {
         resume: args.resume,
@@ -179,7 +179,7 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
 
 /// Runs `quovla sample`.
 pub fn run_sample(args: &SampleArgs) -> anyhow::Result<ExitCode> {
-    quovla_model::threads::share_one_pool();
+    crate::process::share_one_pool();
     let device = device(&args.device)?;
     let policy = Policy::load(&args.checkpoint, &device)
         .with_context(|| format!("loading {}", args.checkpoint.display()))?;

@@ -106,3 +106,15 @@ impl Error {
         }
     }
 }
+
+impl From<quovla_atomic::AtomicError> for Error {
+    fn from(e: quovla_atomic::AtomicError) -> Self {
+        match e {
+            quovla_atomic::AtomicError::TargetExists(path) => Error::TargetExists(path),
+            quovla_atomic::AtomicError::NoFileName(path) => {
+                Error::Spec(format!("{}: target has no file name", path.display()))
+            }
+            quovla_atomic::AtomicError::Io { path, source } => Error::Io { path, source },
+        }
+    }
+}

@@ -46,14 +46,17 @@
 //! ```
 
 pub mod chunk;
+pub mod columns;
 mod error;
 pub mod layout;
+mod merge;
 mod reader;
 pub mod restats;
 mod schema;
 mod sha256;
 mod spec;
 pub mod stats;
+mod sync_report;
 pub mod validate;
 mod writer;
 
@@ -63,6 +66,7 @@ pub use chunk::{
 };
 pub use error::{Error, Result};
 pub use layout::{FeatureInfo, Features, Info};
+pub use merge::{merge, MergeSummary};
 pub use reader::{
     Dataset, EpisodeData, EpisodeMeta, EpisodeReader, ImageData, ReadOptions, VectorData,
 };
@@ -72,5 +76,6 @@ pub use spec::{
     CameraFeature, DatasetSpec, Episode, ImageFormat, VectorFeature, WriteOptions, ACTION_KEY,
     IMAGE_KEY_PREFIX, STATE_KEY,
 };
+pub use sync_report::{SyncReportFile, SYNC_REPORT_PATH};
 pub use validate::{validate, Check, DatasetKind, Finding, Report, Severity, ValidateOptions};
 pub use writer::{DatasetSummary, DatasetWriter, EpisodeIndex};

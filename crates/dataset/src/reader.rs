@@ -3,23 +3,21 @@
 //! Liberal in what it accepts: vectors as fixed-size lists, lists or large lists of
 //! float32/float64 (or a bare float column for shape `[1]`), any integer width for the
 //! index columns, images as `struct{bytes, path}` with binary, large binary or binary view
-//! bytes, extra columns ignored, episodes split over row groups in any way. Damaged files
-//! give an error naming the file, never a panic (the Parquet decoder is run under
-//! `catch_unwind` as a last line of defence).
+//! bytes (the decoders of [`crate::columns`]), extra columns ignored, episodes split over
+//! row groups in any way. Damaged files give an error naming the file, never a panic (the
+//! Parquet decoder is run under `catch_unwind` as a last line of defence).
 
 use std::collections::VecDeque;
 use std::fs::File;
 use std::panic::AssertUnwindSafe;
 use std::path::{Path, PathBuf};
 
-use arrow_array::cast::AsArray;
-use arrow_array::types::{Float32Type, Float64Type};
 use arrow_array::{Array, ArrayRef, RecordBatch};
-use arrow_schema::DataType;
 use bytes::Bytes;
 use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
 use parquet::arrow::ProjectionMask;
 
+use crate::columns;
 use crate::error::{Error, Result};
 use crate::layout::{self, Info, METADATA_COLUMN};
 use crate::spec::{ACTION_KEY, STATE_KEY};
@@ -333,233 +331,45 @@ pub(crate) fn read_all(
     Ok(out)
 }
 
+// The column decoders live in `crate::columns`; these name the file in their errors, as
+// every error of this crate does (the validator calls them too).
+
 pub(crate) fn column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a ArrayRef> {
-    batch
-        .column_by_name(name)
-        .ok_or_else(|| Error::format(path, format!("column {name:?} is missing")))
+    columns::column(batch, name).map_err(|e| e.in_file(path))
 }
 
-/// Any integer column as i64 (no nulls).
+/// Any integer column as i64 (no nulls); see [`columns::ints`].
 pub(crate) fn ints(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<i64>> {
-    use arrow_array::types::*;
-    if a.null_count() > 0 {
-        return Err(Error::format(path, format!("column {name:?} has nulls")));
-    }
-    macro_rules! prim {
-        ($t:ty) => {
-            a.as_primitive::<$t>()
-                .values()
-                .iter()
-                .map(|&v| v as i64)
-                .collect()
-        };
-    }
-    Ok(match a.data_type() {
-        DataType::Int64 => prim!(Int64Type),
-        DataType::Int32 => prim!(Int32Type),
-        DataType::Int16 => prim!(Int16Type),
-        DataType::Int8 => prim!(Int8Type),
-        DataType::UInt32 => prim!(UInt32Type),
-        DataType::UInt16 => prim!(UInt16Type),
-        DataType::UInt8 => prim!(UInt8Type),
-        DataType::UInt64 => {
-            let v = a.as_primitive::<UInt64Type>().values();
-            v.iter()
-                .map(|&x| {
-                    i64::try_from(x)
-                        .map_err(|_| Error::format(path, format!("column {name:?}: {x} too large")))
-                })
-                .collect::<Result<_>>()?
-        }
-        t => {
-            return Err(Error::format(
-                path,
-                format!("column {name:?} is {t}, expected an integer"),
-            ))
-        }
-    })
+    columns::ints(name, a).map_err(|e| e.in_file(path))
 }
 
-fn non_negative(path: &Path, name: &str, v: Vec<i64>) -> Result<Vec<u64>> {
-    v.into_iter()
-        .map(|x| {
-            u64::try_from(x).map_err(|_| Error::format(path, format!("column {name:?}: {x} < 0")))
-        })
-        .collect()
+fn non_negative_ints(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<u64>> {
+    columns::non_negative_ints(name, a).map_err(|e| e.in_file(path))
 }
 
-/// A float column (float32 or float64) as f32.
+/// A float column (float32 or float64) as f32; see [`columns::floats`].
 pub(crate) fn floats(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<f32>> {
-    if a.null_count() > 0 {
-        return Err(Error::format(path, format!("column {name:?} has nulls")));
-    }
-    match a.data_type() {
-        DataType::Float32 => Ok(a.as_primitive::<Float32Type>().values().to_vec()),
-        DataType::Float64 => Ok(a
-            .as_primitive::<Float64Type>()
-            .values()
-            .iter()
-            .map(|&v| v as f32)
-            .collect()),
-        t => Err(Error::format(
-            path,
-            format!("column {name:?} holds {t}, expected float32 or float64"),
-        )),
-    }
+    columns::floats(name, a).map_err(|e| e.in_file(path))
 }
 
-/// A vector column: fixed-size list, list or large list of floats, or a bare float column.
+/// A vector column as (values per row, values); see [`columns::vectors`].
 pub(crate) fn vectors(path: &Path, name: &str, a: &dyn Array) -> Result<(usize, Vec<f32>)> {
-    if a.null_count() > 0 {
-        return Err(Error::format(
-            path,
-            format!("column {name:?} has null rows"),
-        ));
-    }
-    let rows: Vec<ArrayRef> = match a.data_type() {
-        DataType::Float32 | DataType::Float64 => return Ok((1, floats(path, name, a)?)),
-        DataType::FixedSizeList(_, n) => {
-            let l = a.as_fixed_size_list();
-            let dim = usize::try_from(*n).unwrap_or(0);
-            let child = floats(path, name, l.values().as_ref())?;
-            let start = l.offset() * dim;
-            let end = start + l.len() * dim;
-            let values = child.get(start..end).ok_or_else(|| {
-                Error::format(path, format!("column {name:?}: short list values"))
-            })?;
-            return Ok((dim, values.to_vec()));
-        }
-        DataType::List(_) | DataType::LargeList(_) => list_rows(a).unwrap_or_default(),
-        t => {
-            return Err(Error::format(
-                path,
-                format!("column {name:?} is {t}, expected a list of floats"),
-            ))
-        }
-    };
-    let dim = rows.first().map_or(0, |r| r.len());
-    let mut out = Vec::with_capacity(rows.len() * dim);
-    for (i, r) in rows.iter().enumerate() {
-        if r.len() != dim {
-            return Err(Error::format(
-                path,
-                format!(
-                    "column {name:?}: row {i} has {} values, row 0 has {dim}",
-                    r.len()
-                ),
-            ));
-        }
-        out.extend(floats(path, name, r.as_ref())?);
-    }
-    Ok((dim, out))
+    let v = columns::vectors(name, a).map_err(|e| e.in_file(path))?;
+    Ok((v.dim, v.values))
 }
 
-/// An image column: `struct{bytes, path}` (or bare binary) → bytes per row.
+/// An image column's bytes per row, every row required; see [`columns::images`].
 pub(crate) fn images(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<Bytes>> {
-    let (bytes, nulls_from): (&dyn Array, &dyn Array) = match a.data_type() {
-        DataType::Struct(_) => {
-            let s = a.as_struct();
-            let b = s.column_by_name("bytes").ok_or_else(|| {
-                Error::format(path, format!("column {name:?} has no \"bytes\" field"))
-            })?;
-            (b.as_ref(), a)
-        }
-        _ => (a, a),
-    };
-    let missing = |i: usize| {
-        Error::format(
-            path,
-            format!("column {name:?}: frame {i} has no image bytes (path-only images are not supported)"),
-        )
-    };
-    let mut out = Vec::with_capacity(bytes.len());
-    macro_rules! collect {
-        ($arr:expr) => {{
-            let arr = $arr;
-            for i in 0..arr.len() {
-                if arr.is_null(i) || nulls_from.is_null(i) {
-                    return Err(missing(i));
-                }
-                out.push(Bytes::copy_from_slice(arr.value(i)));
-            }
-        }};
-    }
-    match bytes.data_type() {
-        DataType::Binary => collect!(bytes.as_binary::<i32>()),
-        DataType::LargeBinary => collect!(bytes.as_binary::<i64>()),
-        DataType::BinaryView => collect!(bytes.as_binary_view()),
-        t => {
-            return Err(Error::format(
-                path,
-                format!("column {name:?}: image bytes are {t}, expected binary"),
-            ))
-        }
-    }
-    Ok(out)
+    columns::images(name, a).map_err(|e| e.in_file(path))
 }
 
-/// Any string-like column as owned strings (no nulls).
+/// Any string column as owned strings (no nulls); see [`columns::strings`].
 pub(crate) fn strings(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<String>> {
-    if a.null_count() > 0 {
-        return Err(Error::format(path, format!("column {name:?} has nulls")));
-    }
-    Ok(match a.data_type() {
-        DataType::Utf8 => a
-            .as_string::<i32>()
-            .iter()
-            .flatten()
-            .map(str::to_owned)
-            .collect(),
-        DataType::LargeUtf8 => a
-            .as_string::<i64>()
-            .iter()
-            .flatten()
-            .map(str::to_owned)
-            .collect(),
-        DataType::Utf8View => a
-            .as_string_view()
-            .iter()
-            .flatten()
-            .map(str::to_owned)
-            .collect(),
-        t => {
-            return Err(Error::format(
-                path,
-                format!("column {name:?} is {t}, expected strings"),
-            ))
-        }
-    })
+    columns::strings(name, a).map_err(|e| e.in_file(path))
 }
 
-/// The rows of a list or large-list column, each as its own array; `None` for other types.
-fn list_rows(a: &dyn Array) -> Option<Vec<ArrayRef>> {
-    match a.data_type() {
-        DataType::List(_) => {
-            let l = a.as_list::<i32>();
-            Some((0..l.len()).map(|i| l.value(i)).collect())
-        }
-        DataType::LargeList(_) => {
-            let l = a.as_list::<i64>();
-            Some((0..l.len()).map(|i| l.value(i)).collect())
-        }
-        _ => None,
-    }
-}
-
-/// `list<string>` (or large list, or a bare string) per row.
 fn string_lists(path: &Path, name: &str, a: &dyn Array) -> Result<Vec<Vec<String>>> {
-    let rows: Vec<ArrayRef> = match a.data_type() {
-        DataType::List(_) | DataType::LargeList(_) => list_rows(a).unwrap_or_default(),
-        _ => {
-            return Ok(strings(path, name, a)?
-                .into_iter()
-                .map(|s| vec![s])
-                .collect())
-        }
-    };
-    rows.iter()
-        .map(|r| strings(path, name, r.as_ref()))
-        .collect()
+    columns::string_lists(name, a).map_err(|e| e.in_file(path))
 }
 
 fn read_tasks(path: &Path) -> Result<Vec<String>> {
@@ -583,11 +393,7 @@ fn read_tasks(path: &Path) -> Result<Vec<String>> {
     let mut pairs = Vec::new();
     for b in &batches {
         let t = strings(path, &task_col, column(path, b, &task_col)?.as_ref())?;
-        let i = non_negative(
-            path,
-            "task_index",
-            ints(path, "task_index", column(path, b, "task_index")?.as_ref())?,
-        )?;
+        let i = non_negative_ints(path, "task_index", column(path, b, "task_index")?.as_ref())?;
         pairs.extend(i.into_iter().zip(t));
     }
     let mut tasks: Vec<Option<String>> = vec![None; pairs.len()];
@@ -631,11 +437,7 @@ fn read_episodes(root: &Path) -> Result<Vec<EpisodeMeta>> {
     for path in &files {
         for b in read_all(path, Some(&keep))? {
             let int = |name: &str| -> Result<Vec<u64>> {
-                non_negative(
-                    path,
-                    name,
-                    ints(path, name, column(path, &b, name)?.as_ref())?,
-                )
+                non_negative_ints(path, name, column(path, &b, name)?.as_ref())
             };
             let ep = int("episode_index")?;
             let chunk = int("data/chunk_index")?;
@@ -823,14 +625,10 @@ impl EpisodeReader {
 
     fn add_batch(&mut self, path: &Path, b: &RecordBatch) -> Result<()> {
         let n = b.num_rows();
-        let ep = non_negative(
+        let ep = non_negative_ints(
             path,
             "episode_index",
-            ints(
-                path,
-                "episode_index",
-                column(path, b, "episode_index")?.as_ref(),
-            )?,
+            column(path, b, "episode_index")?.as_ref(),
         )?;
         let ts = floats(path, "timestamp", column(path, b, "timestamp")?.as_ref())?;
         let fi = ints(

@@ -48,23 +48,7 @@ impl VectorFeature {
 }
 
 /// How camera frames are encoded inside the Parquet files.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ImageFormat {
-    /// Lossless PNG (what LeRobot writes for `image` features).
-    Png,
-    /// Baseline JPEG.
-    Jpeg,
-}
-
-impl ImageFormat {
-    /// File extension used in the `path` field of the image struct.
-    pub fn extension(self) -> &'static str {
-        match self {
-            ImageFormat::Png => "png",
-            ImageFormat::Jpeg => "jpg",
-        }
-    }
-}
+pub use quovla_image::ImageFormat;
 
 /// A camera stored as an `image` feature (`struct{bytes, path}` per frame).
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -343,88 +343,17 @@ fn round_half_even(x: f64) -> f64 {
     }
 }
 
-/// Decodes a PNG or JPEG frame to interleaved RGB8 (as LeRobot's `convert("RGB")`).
+/// Decodes a PNG or JPEG frame to interleaved RGB8 (as LeRobot's `convert("RGB")`), with
+/// the decoder the converter uses ([`quovla_image::decode_encoded`]).
 pub fn decode_rgb(bytes: &[u8]) -> std::result::Result<(Vec<u8>, usize, usize), String> {
-    if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
-        decode_png(bytes)
-    } else if bytes.starts_with(&[0xFF, 0xD8]) {
-        decode_jpeg(bytes)
-    } else {
-        Err("neither PNG nor JPEG".into())
-    }
+    let rgb = quovla_image::decode_encoded(bytes).map_err(|e| e.to_string())?;
+    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+    Ok((rgb.into_raw(), w, h))
 }
-
-fn decode_png(bytes: &[u8]) -> std::result::Result<(Vec<u8>, usize, usize), String> {
-    let mut decoder =
-        png::Decoder::new_with_limits(std::io::Cursor::new(bytes), png::Limits { bytes: 1 << 30 });
-    decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
-    let mut reader = decoder.read_info().map_err(|e| format!("PNG: {e}"))?;
-    let size = reader
-        .output_buffer_size()
-        .ok_or_else(|| "PNG: image too large".to_string())?;
-    let mut buf = vec![0; size];
-    let info = reader
-        .next_frame(&mut buf)
-        .map_err(|e| format!("PNG: {e}"))?;
-    let (w, h) = (info.width as usize, info.height as usize);
-    buf.truncate(info.buffer_size());
-    let rgb = match info.color_type {
-        png::ColorType::Rgb => buf,
-        png::ColorType::Rgba => buf
-            .chunks_exact(4)
-            .flat_map(|p| [p[0], p[1], p[2]])
-            .collect(),
-        png::ColorType::Grayscale => buf.iter().flat_map(|&g| [g, g, g]).collect(),
-        png::ColorType::GrayscaleAlpha => buf
-            .chunks_exact(2)
-            .flat_map(|p| [p[0], p[0], p[0]])
-            .collect(),
-        png::ColorType::Indexed => return Err("PNG: palette not expanded".into()),
-    };
-    if rgb.len() != w * h * 3 {
-        return Err("PNG: unexpected pixel buffer size".into());
-    }
-    Ok((rgb, w, h))
-}
-
-fn decode_jpeg(bytes: &[u8]) -> std::result::Result<(Vec<u8>, usize, usize), String> {
-    use zune_core::{bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions};
-    // zune-jpeg (what the image crate decodes with) converts grey, YCbCr and CMYK to RGB; one
-    // thread per image.
-    let options = DecoderOptions::default()
-        .jpeg_set_out_colorspace(ColorSpace::RGB)
-        .set_strict_mode(false)
-        .set_max_width(MAX_JPEG_SIDE)
-        .set_max_height(MAX_JPEG_SIDE);
-    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
-    let pixels = decoder.decode().map_err(|e| format!("JPEG: {e}"))?;
-    let (w, h) = decoder
-        .dimensions()
-        .ok_or_else(|| "JPEG: no frame header".to_string())?;
-    let rgb = match decoder.output_colorspace() {
-        Some(ColorSpace::RGB) => pixels,
-        Some(ColorSpace::Luma) => pixels.iter().flat_map(|&g| [g, g, g]).collect(),
-        other => return Err(format!("JPEG: unexpected output colour space {other:?}")),
-    };
-    if rgb.len() != w * h * 3 {
-        return Err("JPEG: unexpected pixel buffer size".into());
-    }
-    Ok((rgb, w, h))
-}
-
-/// The largest JPEG side decoded (a damaged header cannot size a huge allocation).
-const MAX_JPEG_SIDE: usize = 16_384;
 
 /// Width and height from a PNG header without decoding (every frame is checked this way;
 /// only the sampled ones are decoded).
-pub fn png_size(bytes: &[u8]) -> Option<(u32, u32)> {
-    if bytes.len() < 24 || !bytes.starts_with(b"\x89PNG\r\n\x1a\n") || &bytes[12..16] != b"IHDR" {
-        return None;
-    }
-    let w = u32::from_be_bytes([bytes[16], bytes[17], bytes[18], bytes[19]]);
-    let h = u32::from_be_bytes([bytes[20], bytes[21], bytes[22], bytes[23]]);
-    Some((w, h))
-}
+pub use quovla_image::png_size;
 
 /// Checks one episode's camera frames and accumulates the stats of the sampled ones.
 pub(crate) fn camera_episode_stats(

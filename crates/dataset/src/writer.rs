@@ -3,9 +3,8 @@
 
 use std::collections::HashMap;
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::BufWriter;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 use arrow_array::builder::{ListBuilder, StringBuilder};
@@ -20,6 +19,8 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use parquet::schema::types::ColumnPath;
+
+use quovla_atomic::StagedDir;
 
 use crate::error::{Error, Result};
 use crate::layout::{self, Features, Info, CODEBASE_VERSION, METADATA_COLUMN};
@@ -83,8 +84,6 @@ enum Contribution<'a> {
     Image(ImageStats),
 }
 
-static WRITER_SEQ: AtomicU64 = AtomicU64::new(0);
-
 /// Writes a LeRobot v3.0 frame dataset; see the crate docs for the layout.
 ///
 /// Nothing appears at the target until [`finish`](Self::finish) succeeds. Dropping the writer
@@ -92,7 +91,10 @@ static WRITER_SEQ: AtomicU64 = AtomicU64::new(0);
 /// at most a `.<name>.tmp-<pid>` folder beside the target, which is safe to delete.
 pub struct DatasetWriter {
     target: PathBuf,
+    /// `staged`'s folder, where every file is written.
     tmp: PathBuf,
+    /// Taken when the dataset is published; dropping it removes the folder.
+    staged: Option<StagedDir>,
     spec: DatasetSpec,
     options: WriteOptions,
     features: Features,
@@ -161,35 +163,9 @@ impl DatasetWriter {
         if options.chunks_size == 0 {
             return Err(Error::Spec("chunks_size must be positive".into()));
         }
-        let name = target
-            .file_name()
-            .ok_or_else(|| Error::Spec(format!("{}: target has no file name", target.display())))?
-            .to_string_lossy()
-            .into_owned();
-        if target.symlink_metadata().is_ok() && !options.overwrite {
-            return Err(Error::TargetExists(target.to_path_buf()));
-        }
-        let parent = match target.parent() {
-            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-            _ => PathBuf::from("."),
-        };
-        std::fs::create_dir_all(&parent).map_err(|e| Error::io(&parent, e))?;
         // Beside the target, so the final rename stays on one filesystem (atomic).
-        let pid = std::process::id();
-        let tmp = loop {
-            let seq = WRITER_SEQ.fetch_add(1, Ordering::Relaxed);
-            let tmp_name = if seq == 0 {
-                format!(".{name}.tmp-{pid}")
-            } else {
-                format!(".{name}.tmp-{pid}-{seq}")
-            };
-            let tmp = parent.join(tmp_name);
-            match std::fs::create_dir(&tmp) {
-                Ok(()) => break tmp,
-                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
-                Err(e) => return Err(Error::io(&tmp, e)),
-            }
-        };
+        let staged = StagedDir::create(target, options.overwrite)?;
+        let tmp = staged.path().to_path_buf();
         let features = schema::info_features(&spec);
         let global = features
             .iter()
@@ -204,16 +180,12 @@ impl DatasetWriter {
                 }
             })
             .collect::<Result<Vec<_>>>();
-        let global = match global {
-            Ok(g) => g,
-            Err(e) => {
-                let _ = std::fs::remove_dir_all(&tmp);
-                return Err(e);
-            }
-        };
+        // On an error `staged` is dropped, which removes the folder.
+        let global = global?;
         Ok(DatasetWriter {
             target: target.to_path_buf(),
             tmp,
+            staged: Some(staged),
             schema: schema::data_schema(&spec),
             props: writer_properties(&spec),
             spec,
@@ -586,8 +558,9 @@ impl DatasetWriter {
         self.write_tasks_table()?;
         self.write_stats()?;
         self.write_info()?;
-        sync_dir(&self.tmp);
-        self.swap_into_place()?;
+        if let Some(staged) = self.staged.take() {
+            staged.publish(self.options.overwrite)?;
+        }
         self.finished = true;
         Ok(DatasetSummary {
             root: self.target.clone(),
@@ -596,36 +569,6 @@ impl DatasetWriter {
             total_tasks: self.tasks.len() as u64,
             data_files: std::mem::take(&mut self.data_files),
         })
-    }
-
-    fn swap_into_place(&self) -> Result<()> {
-        let exists = self.target.symlink_metadata().is_ok();
-        if !exists {
-            return std::fs::rename(&self.tmp, &self.target)
-                .map_err(|e| Error::io(&self.target, e));
-        }
-        if !self.options.overwrite {
-            return Err(Error::TargetExists(self.target.clone()));
-        }
-        let aside = self.tmp.with_file_name(format!(
-            "{}.old",
-            self.tmp
-                .file_name()
-                .map(|n| n.to_string_lossy())
-                .unwrap_or_default()
-        ));
-        std::fs::rename(&self.target, &aside).map_err(|e| Error::io(&self.target, e))?;
-        if let Err(e) = std::fs::rename(&self.tmp, &self.target) {
-            // Put the old dataset back rather than leave the target missing.
-            let _ = std::fs::rename(&aside, &self.target);
-            return Err(Error::io(&self.target, e));
-        }
-        let removed = if aside.is_dir() {
-            std::fs::remove_dir_all(&aside)
-        } else {
-            std::fs::remove_file(&aside)
-        };
-        removed.map_err(|e| Error::io(&aside, e))
     }
 
     fn write_info(&self) -> Result<()> {
@@ -843,7 +786,7 @@ impl Drop for DatasetWriter {
             // Close the open file first: removing a folder with an open file works on Unix
             // but not on Windows.
             drop(self.current.take());
-            let _ = std::fs::remove_dir_all(&self.tmp);
+            drop(self.staged.take());
         }
     }
 }
@@ -937,17 +880,5 @@ fn write_parquet(
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    }
-    let mut f = File::create(path).map_err(|e| Error::io(path, e))?;
-    f.write_all(bytes).map_err(|e| Error::io(path, e))?;
-    f.sync_all().map_err(|e| Error::io(path, e))
-}
-
-/// Best effort: makes the folder's entries durable before the rename publishes it.
-fn sync_dir(dir: &Path) {
-    if let Ok(f) = File::open(dir) {
-        let _ = f.sync_all();
-    }
+    Ok(quovla_atomic::write_synced(path, bytes)?)
 }

@@ -35,7 +35,7 @@ pub mod image;
 mod select;
 mod sync;
 mod time;
-pub mod toml_location;
+pub use quovla_config::toml_location;
 
 pub use config::{
     ActionSpec, CameraPlan, CameraSpec, ChunkSpec, ConfigSpec, ConvertConfig, Derive, EpisodesSpec,

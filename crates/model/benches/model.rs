@@ -11,6 +11,9 @@ use std::time::Instant;
 
 #[path = "common/batch.rs"]
 mod bench_batch;
+// The binary's process-wide settings, so the bench runs as `quovla train` does.
+#[path = "../../cli/src/process.rs"]
+mod process;
 use bench_batch::batch;
 
 use candle_core::Device;
@@ -32,10 +35,10 @@ fn median_ms(
 }
 
 fn main() -> Result<(), String> {
-    // As `quovla train` does (quovla_model::allocator, quovla_model::threads): freed memory
-    // kept, one pool of threads, the whole run on one of its workers.
-    quovla_model::allocator::keep_freed_memory();
-    let threads = quovla_model::threads::share_one_pool();
+    // As `quovla train` does: freed memory kept, one pool of threads, the whole run on one
+    // of its workers.
+    process::keep_freed_memory();
+    let threads = process::share_one_pool();
     quovla_model::threads::on_worker(|| run(threads).map_err(|e| e.to_string()))
 }
 

@@ -7,7 +7,6 @@
 //! (`softmax_last_dim`, `rms_norm`, `layer_norm`, `rope`, `sdpa`) silently cut the graph, so
 //! this crate does not use them.
 
-pub mod allocator;
 pub mod rng;
 
 pub use rng::Rng;
@@ -35,5 +34,4 @@ pub use params::Params;
 /// The matrix-product ops' earlier home, kept as an alias of [`fused`] while other code still
 /// names it (`threads.rs`'s docs).
 #[doc(hidden)]
-pub use fused as fused_gemm;
 pub use tokenizer::{PromptFormat, Tokenizer, Tokens};

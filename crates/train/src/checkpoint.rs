@@ -20,15 +20,17 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
-use std::io::{Read, Write};
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor, Var};
+use quovla_atomic::StagedDir;
 use quovla_model::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::adamw::{AdamW, AdamWOptions};
 use crate::config::TrainConfig;
+
 use crate::error::{Error, Result};
 use crate::loader::{DataShape, LoaderState};
 
@@ -120,22 +122,11 @@ pub fn dataset_norm_stats(dataset: &quovla_dataset::ChunkDataset) -> PathBuf {
 }
 
 fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut f = File::create(path).map_err(|e| Error::io(path, e))?;
-    f.write_all(bytes).map_err(|e| Error::io(path, e))?;
-    f.sync_all().map_err(|e| Error::io(path, e))
+    Ok(quovla_atomic::write_synced(path, bytes)?)
 }
 
 fn sync_file(path: &Path) -> Result<()> {
-    File::open(path)
-        .and_then(|f| f.sync_all())
-        .map_err(|e| Error::io(path, e))
-}
-
-fn sync_dir(path: &Path) {
-    // Best effort: not every filesystem lets a folder be synced.
-    if let Ok(d) = File::open(path) {
-        let _ = d.sync_all();
-    }
+    Ok(quovla_atomic::sync_file(path)?)
 }
 
 /// Writes the checkpoint of `state.step` under `<output>/checkpoints/` and returns its
@@ -162,11 +153,9 @@ pub fn save(
     std::fs::create_dir_all(&root).map_err(|e| Error::io(&root, e))?;
     let name = step_dir_name(state.step);
     let dir = root.join(&name);
-    let tmp = root.join(format!(".{name}.tmp-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    }
-    std::fs::create_dir(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    // An existing folder of the same step is replaced (a rerun of the same step).
+    let staged = StagedDir::create(&dir, true)?;
+    let tmp = staged.path().to_path_buf();
     let written = (|| -> Result<()> {
         let mut map: HashMap<&str, Tensor> = HashMap::with_capacity(model.len());
         for (n, t) in model {
@@ -188,30 +177,11 @@ pub fn save(
         write_synced(&tmp.join(NORM_STATS_FILE), &stats)?;
         write_synced(&tmp.join(STATE_FILE), &json_bytes(state)?)?;
         write_synced(&tmp.join(POLICY_FILE), &json_bytes(shape)?)?;
-        sync_dir(&tmp);
         Ok(())
     })();
-    if let Err(e) = written {
-        let _ = std::fs::remove_dir_all(&tmp);
-        return Err(e);
-    }
-    let old = root.join(format!(".{name}.old-{}", std::process::id()));
-    let had_old = dir.exists();
-    if had_old {
-        std::fs::rename(&dir, &old).map_err(|e| Error::io(&dir, e))?;
-    }
-    if let Err(e) = std::fs::rename(&tmp, &dir) {
-        if had_old {
-            let _ = std::fs::rename(&old, &dir);
-        }
-        let _ = std::fs::remove_dir_all(&tmp);
-        return Err(Error::io(&dir, e));
-    }
-    if had_old {
-        std::fs::remove_dir_all(&old).map_err(|e| Error::io(&old, e))?;
-    }
-    sync_dir(&root);
-    Ok(dir)
+    // On an error `staged` is dropped, which removes the folder.
+    written?;
+    Ok(staged.publish(true)?)
 }
 
 fn json_bytes<T: Serialize>(v: &T) -> Result<Vec<u8>> {

@@ -16,11 +16,11 @@
 
 use std::path::{Path, PathBuf};
 
-use quovla_episodes::toml_location::{locate, parse_error};
+use quovla_config::toml_location::{locate, parse_error};
 use serde::{Deserialize, Serialize};
 
 /// Why a config could not be loaded: the convert config's error type (file, line, key path).
-pub use quovla_episodes::ConfigError;
+pub use quovla_config::ConfigError;
 
 /// Model size.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]

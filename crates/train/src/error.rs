@@ -81,6 +81,15 @@ pub enum Error {
     Stats(#[from] quovla_stats::StatsError),
 }
 
+impl From<quovla_atomic::AtomicError> for Error {
+    fn from(e: quovla_atomic::AtomicError) -> Self {
+        match e {
+            quovla_atomic::AtomicError::Io { path, source } => Error::Io { path, source },
+            other => Error::Options(other.to_string()),
+        }
+    }
+}
+
 impl Error {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Error {
         Error::Io {

@@ -9,11 +9,14 @@
 //! - [`loader`]: batches from a chunk dataset (docs/chunk-dataset.md): deterministic shuffle
 //!   by (seed, epoch), memory-bounded row-group reads, parallel image decode, openpi's
 //!   `resize_with_pad` and augmentation, a prefetch thread, resumable position;
-//! - [`checkpoint`]: atomic checkpoint folders with `latest` resolution and pruning.
+//! - [`checkpoint`]: atomic checkpoint folders with `latest` resolution and pruning;
+//! - [`trainer`]: the training loop ([`trainer::train`]: steps, validation, checkpoints,
+//!   resume), reporting progress as events the caller prints;
+//! - [`policy`]: a trained checkpoint loaded for inference (`quovla sample`, `quovla serve`).
 //!
 //! All randomness draws from [`quovla_model::Rng`], so a resumed run repeats an
-//! uninterrupted one. The model, the objective and the training loop live elsewhere
-//! (`quovla-model`, the CLI).
+//! uninterrupted one. The model and the objective live in `quovla-model`; printing and the
+//! process-wide settings in the binary.
 
 pub mod adamw;
 pub mod checkpoint;

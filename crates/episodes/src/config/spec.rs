@@ -34,39 +34,7 @@ pub enum Policy {
     Skip,
 }
 
-/// Encoded image format of a camera feature.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ImageFormat {
-    /// PNG, lossless (the default).
-    #[default]
-    Png,
-    /// JPEG at `quality`.
-    Jpeg,
-}
-
-impl ImageFormat {
-    /// `png` or `jpeg`.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            ImageFormat::Png => "png",
-            ImageFormat::Jpeg => "jpeg",
-        }
-    }
-}
-
-/// PNG compression effort.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum PngCompression {
-    /// Fastest (the default: the codec is the cost of a conversion).
-    #[default]
-    Fast,
-    /// zlib's default level.
-    Default,
-    /// Smallest files, slowest.
-    Best,
-}
+pub use quovla_image::{ImageFormat, PngCompression};
 
 /// How an action is derived from the state.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]

@@ -2,19 +2,21 @@
 use std::collections::BTreeSet;
 
 use bytes::Bytes;
+use candle_core::{Device, Tensor};
 use quovla_dataset::{
-    build_chunks, CameraFeature, ChunkOptions, DatasetSpec, DatasetWriter, Episode, ImageFormat,
-    VectorFeature, WriteOptions,
+    build_chunks, CameraFeature, ChunkDataset, ChunkOptions, DatasetSpec, DatasetWriter, Episode,
+    ImageFormat, Split, VectorFeature, WriteOptions,
 };
 
 use super::*;
+use crate::config::AugmentConfig;
 
 const LENGTHS: [usize; 6] = [5, 7, 4, 6, 8, 3];
 
 /// A uniform PNG whose colour encodes (episode, frame).
 fn png(w: u32, h: u32, e: usize, f: usize) -> Bytes {
-    use quovla_episodes::image::{encode, OutputFormat};
-    use quovla_episodes::PngCompression;
+    use quovla_image::PngCompression;
+    use quovla_image::{encode, OutputFormat};
     let img = image::RgbImage::from_pixel(w, h, image::Rgb(color(e, f)));
     Bytes::from(encode(&img, OutputFormat::Png(PngCompression::Fast)).unwrap())
 }
@@ -127,45 +129,6 @@ fn same(a: &Batch, b: &Batch) -> bool {
             .iter()
             .zip(&b.images)
             .all(|(x, y)| bits(x) == bits(y))
-}
-
-#[test]
-fn epoch_order_is_a_deterministic_block_shuffle() {
-    let groups: Vec<Group> = [5usize, 7, 4, 6]
-        .iter()
-        .enumerate()
-        .map(|(i, &rows)| Group {
-            file: 0,
-            row_group: i,
-            rows,
-        })
-        .collect();
-    let all: BTreeSet<(u32, u32)> = sequential_order(&groups)
-        .iter()
-        .map(|r| (r.group, r.row))
-        .collect();
-    assert_eq!(all.len(), 22);
-    for buffer in [1, 8, 100] {
-        let a = epoch_order(&groups, 1, 0, buffer);
-        assert_eq!(a, epoch_order(&groups, 1, 0, buffer));
-        assert_ne!(a, epoch_order(&groups, 1, 1, buffer));
-        assert_ne!(a, epoch_order(&groups, 2, 0, buffer));
-        let got: BTreeSet<(u32, u32)> = a.iter().map(|r| (r.group, r.row)).collect();
-        assert_eq!(got, all, "every row once");
-        assert_eq!(a.len(), 22);
-        if buffer == 1 {
-            // One row group per window: each group's rows are contiguous.
-            let changes = a.windows(2).filter(|w| w[0].group != w[1].group).count();
-            assert_eq!(changes, groups.len() - 1);
-        }
-    }
-    // Last uses.
-    let order = epoch_order(&groups, 1, 0, 8);
-    let last = last_uses(&order, 4);
-    for (g, &l) in last.iter().enumerate() {
-        assert_eq!(order[l].group as usize, g);
-        assert!(order[l + 1..].iter().all(|r| r.group as usize != g));
-    }
 }
 
 #[test]
@@ -346,71 +309,4 @@ fn camera_selection_and_errors() {
     o.cameras = cams;
     let e = TrainLoader::new(ds, o, LoaderState::default(), &Device::Cpu).unwrap_err();
     assert!(e.to_string().contains("fewer than batch_size 64"), "{e}");
-}
-
-#[test]
-fn image_ops() {
-    let mut rng = Rng::new(1);
-    let img = Image {
-        w: 4,
-        h: 3,
-        px: (0..36).map(|_| rng.uniform() as f32).collect(),
-    };
-    // A crop of the whole image resized to itself is the identity; rotating by 0 too.
-    assert_eq!(crop_resize(&img, 0, 0, 3, 4), img);
-    let r0 = rotate(&img, 0.0);
-    for (a, b) in r0.px.iter().zip(&img.px) {
-        assert!((a - b).abs() < 1e-6);
-    }
-    // A quarter turn of a square image moves pixels around the centre.
-    let sq = Image {
-        w: 3,
-        h: 3,
-        px: (0..27).map(|i| (i / 3) as f32 / 9.0).collect(),
-    };
-    let q = rotate(&sq, 90.0);
-    // Output (x=2, y=1) samples input (x=1, y=2) for +90°: sx = cx + dx cos − dy sin.
-    assert!((q.at(2, 1, 0) - sq.at(1, 2, 0)).abs() < 1e-5);
-    assert!((q.at(1, 1, 0) - sq.at(1, 1, 0)).abs() < 1e-6);
-    // A 2×2 crop of a 4×4 ramp resized back doubles it (half-pixel centres).
-    let ramp = Image {
-        w: 4,
-        h: 4,
-        px: (0..48).map(|i| ((i / 3) % 4) as f32).collect(),
-    };
-    let c = crop_resize(&ramp, 0, 0, 2, 2);
-    let row: Vec<f32> = (0..4).map(|x| c.at(x, 0, 0)).collect();
-    assert_eq!(row, vec![0.0, 0.25, 0.75, 1.0]);
-    // Colour jitter: factors 1 change nothing; brightness scales; saturation 0 is grey.
-    let mut j = img.clone();
-    color_jitter(&mut j, 1.0, 1.0, 1.0);
-    for (a, b) in j.px.iter().zip(&img.px) {
-        assert!((a - b).abs() < 1e-6);
-    }
-    let mut d = img.clone();
-    color_jitter(&mut d, 0.5, 1.0, 1.0);
-    assert!((d.px[5] - img.px[5] * 0.5).abs() < 1e-6);
-    let mut g = img.clone();
-    color_jitter(&mut g, 1.0, 1.0, 0.0);
-    for p in g.px.chunks_exact(3) {
-        assert!((p[0] - p[1]).abs() < 1e-6 && (p[1] - p[2]).abs() < 1e-6);
-    }
-    // Wrist cameras: no geometry, so a uniform image stays uniform (only colour changes).
-    let flat = Image {
-        w: 8,
-        h: 8,
-        px: vec![0.5; 192],
-    };
-    let cfg = AugmentConfig::default();
-    let w = augment_image(flat.clone(), &cfg, true, &mut Rng::new(2));
-    assert!(w.px.iter().all(|&v| (v - w.px[0]).abs() < 1e-6));
-    // Others get rotated: darker corners appear (black comes in from outside).
-    let o = augment_image(flat, &cfg, false, &mut Rng::new(2));
-    let (lo, hi) =
-        o.px.iter()
-            .fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
-    assert!(hi - lo > 1e-3, "{lo} {hi}");
-    assert!(o.px.iter().all(|&v| (0.0..=1.0).contains(&v)));
-    // Undecodable bytes are an error, not a panic.
-    assert!(process_image(b"not an image", 8, None).is_err());
 }

@@ -1,5 +1,5 @@
 //! What the model's integration tests share.
-// Each test crate includes this module and uses a part of it.
+// Each test module uses a part of it.
 #![allow(dead_code)]
 
 use candle_core::{Device, Tensor};

@@ -2,7 +2,7 @@
 //! and the key path at a byte offset, so config errors (parse errors too) can name both.
 //! Shared by the convert config and the train config.
 
-use crate::error::ConfigError;
+use crate::ConfigError;
 
 /// A toml parse error as a [`ConfigError::Parse`] with line, column and, where toml did not
 /// name it, the key at the error's place.

@@ -2,8 +2,7 @@
 //! paper's Table 5 is a switch that changes what it should.
 #![allow(clippy::unwrap_used)]
 
-mod common;
-use common::{max_abs_diff, perturbed};
+use crate::common::{max_abs_diff, perturbed};
 
 use candle_core::{DType, Device, Tensor};
 use quovla_model::config::{ModelConfig, Ste};

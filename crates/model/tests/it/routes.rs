@@ -3,8 +3,7 @@
 //! changes.
 #![allow(clippy::unwrap_used)]
 
-mod common;
-use common::{max_abs_diff, perturbed};
+use crate::common::{max_abs_diff, perturbed};
 
 use candle_core::{Device, Tensor};
 use quovla_model::{

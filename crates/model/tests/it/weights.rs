@@ -8,14 +8,12 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 use quovla_model::weights::load_pretrained;
 use quovla_model::{ModelConfig, ModelError, QuoVla};
+use quovla_testkit::TempDir;
 
 const PG: &str = "paligemma_with_expert.paligemma.";
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("quovla-weights-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn tmp(name: &str) -> TempDir {
+    TempDir::new(&format!("weights-{name}"))
 }
 
 /// A source model's tensors as openpi names them (no quovla.* parameters), plus the
@@ -67,7 +65,8 @@ fn final_route() -> ModelConfig {
 #[test]
 fn the_default_route_has_no_prefix_projections_to_copy() {
     let source = QuoVla::new(ModelConfig::tiny(), 1, &Device::Cpu).unwrap();
-    let dir = tmp("openpi-per-layer");
+    let scratch = tmp("openpi-per-layer");
+    let dir = scratch.path();
     save(
         &dir,
         "model.safetensors",
@@ -86,7 +85,8 @@ fn the_default_route_has_no_prefix_projections_to_copy() {
 fn openpi_and_lerobot_checkpoints_load_f32_and_bf16() {
     let source = QuoVla::new(ModelConfig::tiny(), 1, &Device::Cpu).unwrap();
     for (layout, dtype) in [("openpi", DType::F32), ("lerobot", DType::BF16)] {
-        let dir = tmp(layout);
+        let scratch = tmp(layout);
+        let dir = scratch.path();
         let mut t = openpi_tensors(&source, dtype);
         if layout == "lerobot" {
             t = t
@@ -146,14 +146,14 @@ fn openpi_and_lerobot_checkpoints_load_f32_and_bf16() {
                     .unwrap()
             )
         );
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
 
 #[test]
 fn sharded_hugging_face_paligemma_loads_the_vlm() {
     let source = QuoVla::new(ModelConfig::tiny(), 1, &Device::Cpu).unwrap();
-    let dir = tmp("paligemma");
+    let scratch = tmp("paligemma");
+    let dir = scratch.path();
     let mut shards: [HashMap<String, Tensor>; 2] = Default::default();
     let mut index = serde_json::Map::new();
     for (name, t) in source.params().tensors() {
@@ -225,14 +225,14 @@ fn sharded_hugging_face_paligemma_loads_the_vlm() {
         .iter()
         .any(|n| n.contains("gemma_expert.model.layers.0.mlp.up_proj")));
     assert!(report.fresh.iter().any(|n| n == "action_in_proj.weight"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn bad_checkpoints_name_the_tensor() {
     let source = QuoVla::new(ModelConfig::tiny(), 1, &Device::Cpu).unwrap();
     let target = QuoVla::new(ModelConfig::tiny(), 2, &Device::Cpu).unwrap();
-    let dir = tmp("bad");
+    let scratch = tmp("bad");
+    let dir = scratch.path();
     let good = openpi_tensors(&source, DType::F32);
 
     let mut unknown = good.clone();
@@ -293,5 +293,4 @@ fn bad_checkpoints_name_the_tensor() {
         load_pretrained(&target, &dir),
         Err(ModelError::Weights { .. })
     ));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
