@@ -1,6 +1,6 @@
 //! What the model's integration tests share.
 // Each test module uses a part of it.
-#![allow(dead_code)]
+#![allow(dead_code, clippy::unwrap_used)]
 
 use candle_core::{Device, Tensor};
 use quovla_model::config::{Init, ModelConfig};

@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used)]
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 use quovla_model::weights::load_pretrained;
@@ -68,12 +68,12 @@ fn the_default_route_has_no_prefix_projections_to_copy() {
     let scratch = tmp("openpi-per-layer");
     let dir = scratch.path();
     save(
-        &dir,
+        dir,
         "model.safetensors",
         &openpi_tensors(&source, DType::F32),
     );
     let target = QuoVla::new(ModelConfig::tiny(), 2, &Device::Cpu).unwrap();
-    let report = load_pretrained(&target, &dir).unwrap();
+    let report = load_pretrained(&target, dir).unwrap();
     assert_eq!(report.copied_from_vlm, 0);
     assert!(report
         .fresh
@@ -94,9 +94,9 @@ fn openpi_and_lerobot_checkpoints_load_f32_and_bf16() {
                 .map(|(k, v)| (format!("model.{k}"), v))
                 .collect();
         }
-        save(&dir, "model.safetensors", &t);
+        save(dir, "model.safetensors", &t);
         let target = QuoVla::new(final_route(), 2, &Device::Cpu).unwrap();
-        let report = load_pretrained(&target, &dir).unwrap();
+        let report = load_pretrained(&target, dir).unwrap();
         assert_eq!(
             report.ignored,
             vec![if layout == "lerobot" {
@@ -187,15 +187,15 @@ fn sharded_hugging_face_paligemma_loads_the_vlm() {
         );
         shards[shard].insert(hf, t.to_dtype(DType::BF16).unwrap());
     }
-    save(&dir, "model-00001-of-00002.safetensors", &shards[0]);
-    save(&dir, "model-00002-of-00002.safetensors", &shards[1]);
+    save(dir, "model-00001-of-00002.safetensors", &shards[0]);
+    save(dir, "model-00002-of-00002.safetensors", &shards[1]);
     std::fs::write(
         dir.join("model.safetensors.index.json"),
         serde_json::json!({"metadata": {}, "weight_map": index}).to_string(),
     )
     .unwrap();
     let target = QuoVla::new(ModelConfig::tiny(), 2, &Device::Cpu).unwrap();
-    let report = load_pretrained(&target, &dir).unwrap();
+    let report = load_pretrained(&target, dir).unwrap();
     let bf = |n: &str| {
         values(
             &source
@@ -240,8 +240,8 @@ fn bad_checkpoints_name_the_tensor() {
         "paligemma_with_expert.paligemma.model.extra.weight".into(),
         Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
     );
-    save(&dir, "model.safetensors", &unknown);
-    match load_pretrained(&target, &dir) {
+    save(dir, "model.safetensors", &unknown);
+    match load_pretrained(&target, dir) {
         Err(ModelError::UnknownTensor { name, .. }) => {
             assert_eq!(name, "paligemma_with_expert.paligemma.model.extra.weight")
         }
@@ -250,8 +250,8 @@ fn bad_checkpoints_name_the_tensor() {
 
     let mut missing = good.clone();
     missing.remove("action_out_proj.bias");
-    save(&dir, "model.safetensors", &missing);
-    match load_pretrained(&target, &dir) {
+    save(dir, "model.safetensors", &missing);
+    match load_pretrained(&target, dir) {
         Err(ModelError::MissingTensor { name, .. }) => assert_eq!(name, "action_out_proj.bias"),
         other => panic!("{other:?}"),
     }
@@ -261,8 +261,8 @@ fn bad_checkpoints_name_the_tensor() {
         "time_mlp_in.bias".into(),
         Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
     );
-    save(&dir, "model.safetensors", &misshapen);
-    match load_pretrained(&target, &dir) {
+    save(dir, "model.safetensors", &misshapen);
+    match load_pretrained(&target, dir) {
         Err(ModelError::Shape { name, found, .. }) => {
             assert_eq!(name, "time_mlp_in.bias");
             assert_eq!(found, vec![3]);
@@ -276,12 +276,12 @@ fn bad_checkpoints_name_the_tensor() {
     )
     .unwrap();
     assert!(matches!(
-        load_pretrained(&target, &dir),
+        load_pretrained(&target, dir),
         Err(ModelError::Weights { .. })
     ));
     std::fs::remove_file(dir.join("model.safetensors")).unwrap();
     assert!(matches!(
-        load_pretrained(&target, &dir),
+        load_pretrained(&target, dir),
         Err(ModelError::Weights { .. })
     ));
     std::fs::write(
@@ -290,7 +290,7 @@ fn bad_checkpoints_name_the_tensor() {
     )
     .unwrap();
     assert!(matches!(
-        load_pretrained(&target, &dir),
+        load_pretrained(&target, dir),
         Err(ModelError::Weights { .. })
     ));
 }
