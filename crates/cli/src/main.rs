@@ -116,19 +116,14 @@ fn main() -> ExitCode {
     }
 }
 
-/// The error and its causes, `: `-separated, leaving out a cause whose text the message
-/// already carries: library errors such as `{path}: {source}` print their source and also
-/// expose it as `source()`, and anyhow's `{:#}` would print it twice.
+/// The error and its causes, `: `-separated. quovla's library errors either print their
+/// cause or return it from `source()`, never both (DESIGN §16), so each level is printed once.
 fn render(error: &anyhow::Error) -> String {
-    let mut message = error.to_string();
-    for cause in error.chain().skip(1) {
-        let text = cause.to_string();
-        if !message.contains(&text) {
-            message.push_str(": ");
-            message.push_str(&text);
-        }
-    }
-    message
+    error
+        .chain()
+        .map(|cause| cause.to_string())
+        .collect::<Vec<_>>()
+        .join(": ")
 }
 
 /// `quovla cat x | head` closes our stdout early; that is not an error.

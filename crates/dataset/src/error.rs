@@ -7,36 +7,36 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// An I/O error on a file or folder.
-    #[error("{path}: {source}")]
+    #[error("{path}: {cause}")]
     Io {
         /// The file or folder.
         path: PathBuf,
         /// The underlying error.
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// The Parquet library rejected a file (truncated, corrupt, unsupported).
-    #[error("{path}: parquet: {source}")]
+    #[error("{path}: parquet: {cause}")]
     Parquet {
         /// The file.
         path: PathBuf,
         /// The underlying error.
-        source: parquet::errors::ParquetError,
+        cause: parquet::errors::ParquetError,
     },
     /// Arrow rejected a batch or schema.
-    #[error("{path}: arrow: {source}")]
+    #[error("{path}: arrow: {cause}")]
     Arrow {
         /// The file being written or read.
         path: PathBuf,
         /// The underlying error.
-        source: arrow_schema::ArrowError,
+        cause: arrow_schema::ArrowError,
     },
     /// A JSON file does not parse or does not have the expected shape.
-    #[error("{path}: invalid JSON: {source}")]
+    #[error("{path}: invalid JSON: {cause}")]
     Json {
         /// The file.
         path: PathBuf,
         /// The underlying error.
-        source: serde_json::Error,
+        cause: serde_json::Error,
     },
     /// A file parses but its content is not what the layout requires.
     #[error("{path}: {message}")]
@@ -81,7 +81,7 @@ impl Error {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),
-            source,
+            cause: source,
         }
     }
 
@@ -95,14 +95,14 @@ impl Error {
     pub(crate) fn parquet(path: impl Into<PathBuf>, source: parquet::errors::ParquetError) -> Self {
         Error::Parquet {
             path: path.into(),
-            source,
+            cause: source,
         }
     }
 
     pub(crate) fn arrow(path: impl Into<PathBuf>, source: arrow_schema::ArrowError) -> Self {
         Error::Arrow {
             path: path.into(),
-            source,
+            cause: source,
         }
     }
 }
@@ -114,7 +114,7 @@ impl From<quovla_atomic::AtomicError> for Error {
             quovla_atomic::AtomicError::NoFileName(path) => {
                 Error::Spec(format!("{}: target has no file name", path.display()))
             }
-            quovla_atomic::AtomicError::Io { path, source } => Error::Io { path, source },
+            quovla_atomic::AtomicError::Io { path, source } => Error::Io { path, cause: source },
         }
     }
 }

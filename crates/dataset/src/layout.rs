@@ -219,7 +219,7 @@ impl Info {
         let text = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
         let info: Info = serde_json::from_slice(&text).map_err(|source| Error::Json {
             path: path.clone(),
-            source,
+            cause: source,
         })?;
         if !info.codebase_version.starts_with("v3.") {
             return Err(Error::format(

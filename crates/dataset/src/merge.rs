@@ -192,3 +192,125 @@ fn extra_vectors(data: &EpisodeData) -> Vec<Vec<f32>> {
         .map(|v| v.values.clone())
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeMap;
+
+    fn scratch(tag: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("quovla-merge-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("scratch folder");
+        dir
+    }
+
+    fn spec() -> DatasetSpec {
+        DatasetSpec {
+            fps: 10,
+            robot_type: Some("arm".into()),
+            state: Some(VectorFeature::state(["x", "y"])),
+            action: Some(VectorFeature::action(["x", "y"])),
+            extra: vec![VectorFeature::new("observation.velocity", ["v"])],
+            cameras: vec![CameraFeature {
+                key: "observation.images.main".into(),
+                height: 4,
+                width: 6,
+                channels: 3,
+                image_format: ImageFormat::Png,
+            }],
+        }
+    }
+
+    fn episode(i: usize) -> Episode {
+        let frames = 3 + i;
+        let png = |f: usize| {
+            let value = (i * 40 + f * 7) as u8;
+            let img = quovla_image::RgbImage::from_pixel(6, 4, quovla_image::Rgb([value, 9, 200]));
+            let bytes =
+                quovla_image::encode(&img, quovla_image::OutputFormat::Png(Default::default()))
+                    .expect("png");
+            bytes::Bytes::from(bytes)
+        };
+        let mut metadata = BTreeMap::new();
+        metadata.insert("source".into(), serde_json::Value::from(format!("log-{i}")));
+        Episode {
+            task: format!("task {}", i % 2),
+            timestamps: (0..frames).map(|f| f as f32 / 10.0).collect(),
+            state: (0..frames * 2).map(|v| (v + i) as f32 * 0.5).collect(),
+            action: (0..frames * 2).map(|v| (v * i) as f32 - 1.0).collect(),
+            extra: vec![(0..frames).map(|v| v as f32).collect()],
+            images: vec![(0..frames).map(png).collect()],
+            metadata,
+        }
+    }
+
+    /// Writes episodes `range` as one dataset with a sync report naming them.
+    fn write(root: &Path, range: std::ops::Range<usize>) {
+        let mut w = DatasetWriter::create(root, spec(), WriteOptions::default()).expect("writer");
+        let mut reports = SyncReportFile::default();
+        for (local, i) in range.enumerate() {
+            w.write_episode(&episode(i)).expect("episode");
+            reports
+                .episodes
+                .push(serde_json::json!({ "source": format!("log-{i}"), "episode_index": local }));
+        }
+        reports.write(w.temp_dir()).expect("report");
+        w.finish().expect("finish");
+    }
+
+    fn files(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+        fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<PathBuf, Vec<u8>>) {
+            for entry in std::fs::read_dir(dir).expect("read_dir") {
+                let path = entry.expect("entry").path();
+                if path.is_dir() {
+                    walk(root, &path, out);
+                } else {
+                    let rel = path.strip_prefix(root).expect("inside").to_path_buf();
+                    out.insert(rel, std::fs::read(&path).expect("read"));
+                }
+            }
+        }
+        let mut out = BTreeMap::new();
+        walk(root, root, &mut out);
+        out
+    }
+
+    #[test]
+    fn merged_shards_are_byte_identical_to_one_dataset() {
+        let dir = scratch("identity");
+        write(&dir.join("single"), 0..5);
+        write(&dir.join("a"), 0..2);
+        write(&dir.join("b"), 2..5);
+        let summary =
+            merge(&[dir.join("a"), dir.join("b")], &dir.join("merged"), false).expect("merge");
+        assert_eq!((summary.shards, summary.episodes, summary.tasks), (2, 5, 2));
+        let (single, merged) = (files(&dir.join("single")), files(&dir.join("merged")));
+        assert_eq!(
+            single.keys().collect::<Vec<_>>(),
+            merged.keys().collect::<Vec<_>>()
+        );
+        for (path, bytes) in &single {
+            assert!(merged[path] == *bytes, "{} differs", path.display());
+        }
+        std::fs::remove_dir_all(&dir).expect("cleanup");
+    }
+
+    #[test]
+    fn shards_of_different_configs_are_refused_and_nothing_is_written() {
+        let dir = scratch("mismatch");
+        write(&dir.join("a"), 0..2);
+        let mut other = spec();
+        other.fps = 20;
+        let mut w =
+            DatasetWriter::create(&dir.join("b"), other, WriteOptions::default()).expect("writer");
+        w.write_episode(&episode(3)).expect("episode");
+        w.finish().expect("finish");
+        let err = merge(&[dir.join("a"), dir.join("b")], &dir.join("merged"), false)
+            .expect_err("different fps");
+        assert!(err.to_string().contains("differ"), "{err}");
+        assert!(!dir.join("merged").exists());
+        assert!(merge(&[], &dir.join("merged"), false).is_err());
+        std::fs::remove_dir_all(&dir).expect("cleanup");
+    }
+}

@@ -155,7 +155,7 @@ impl Dataset {
         let stats = match std::fs::read(&stats_path) {
             Ok(b) => Some(serde_json::from_slice(&b).map_err(|source| Error::Json {
                 path: stats_path.clone(),
-                source,
+                cause: source,
             })?),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
             Err(e) => return Err(Error::io(&stats_path, e)),

@@ -27,7 +27,7 @@ impl SyncReportFile {
         let path = root.join(SYNC_REPORT_PATH);
         let mut text = serde_json::to_vec_pretty(self).map_err(|source| Error::Json {
             path: path.clone(),
-            source,
+            cause: source,
         })?;
         text.push(b'\n');
         Ok(quovla_atomic::write_synced(&path, &text)?)
@@ -39,7 +39,7 @@ impl SyncReportFile {
         let path = root.join(SYNC_REPORT_PATH);
         match std::fs::read(&path) {
             Ok(bytes) => {
-                serde_json::from_slice(&bytes).map_err(|source| Error::Json { path, source })
+                serde_json::from_slice(&bytes).map_err(|source| Error::Json { path, cause: source })
             }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(SyncReportFile::default()),
             Err(e) => Err(Error::io(path, e)),

@@ -11,13 +11,12 @@ pub use quovla_config::ConfigError;
 #[derive(Debug, thiserror::Error)]
 pub enum EpisodeError {
     /// The log could not be opened or read (damage, I/O, a missing or unparsable definition).
-    #[error("{path}: {source}")]
+    #[error("{path}: {cause}")]
     Log {
         /// The log.
         path: PathBuf,
         /// The reader's error (boxed: it is large and errors travel by value).
-        #[source]
-        source: Box<quovla_logs::LogError>,
+        cause: Box<quovla_logs::LogError>,
     },
     /// A topic the config reads is not in the log (`on_error.missing_topic = "skip"` skips
     /// the log instead).
@@ -60,13 +59,12 @@ pub enum EpisodeError {
         message: String,
     },
     /// A message could not be decoded with its definition (a damaged payload).
-    #[error("{path}: {source}")]
+    #[error("{path}: {cause}")]
     Decode {
         /// The log.
         path: PathBuf,
         /// The decoder's error (names topic, type and time).
-        #[source]
-        source: Box<quovla_logs::LogError>,
+        cause: Box<quovla_logs::LogError>,
     },
     /// A frame between two complete frames had a stream older than its `max_age`
     /// (`on_error.stale = "error"`).
@@ -92,7 +90,7 @@ pub enum EpisodeError {
         max_age_ns: u64,
     },
     /// An image could not be decoded or converted (`on_error.corrupt_image`).
-    #[error("{path}: topic {topic}, image at {}: {source}", fmt_ns(*log_time_ns))]
+    #[error("{path}: topic {topic}, image at {}: {cause}", fmt_ns(*log_time_ns))]
     CorruptImage {
         /// The log.
         path: PathBuf,
@@ -101,8 +99,7 @@ pub enum EpisodeError {
         /// The message's log time.
         log_time_ns: u64,
         /// What is wrong with it.
-        #[source]
-        source: crate::image::ImageError,
+        cause: crate::image::ImageError,
     },
     /// A NaN or infinite value in a state or action dimension (`on_error.non_finite`).
     #[error("{path}: topic {topic}, message at {}: `{dimension}` is {value}", fmt_ns(*log_time_ns))]

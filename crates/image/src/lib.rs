@@ -11,7 +11,9 @@
 use std::io::Cursor;
 
 use image::codecs::png::{CompressionType, FilterType as PngFilter, PngEncoder};
-use image::{ExtendedColorType, ImageEncoder, ImageReader, Limits, RgbImage};
+use image::{ExtendedColorType, ImageEncoder, ImageReader, Limits};
+/// The pixel buffer every function here takes and returns (the `image` crate's).
+pub use image::{Rgb, RgbImage};
 use rayon::prelude::*;
 
 use serde::{Deserialize, Serialize};

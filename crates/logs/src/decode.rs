@@ -76,7 +76,7 @@ impl Decoder {
                     topic: channel.topic.clone(),
                     message_type: channel.message_type.clone(),
                     log_time_ns: message.log_time_ns,
-                    source,
+                    cause: source,
                 }
             })?;
         let schema = self.schema_of(channel)?;
@@ -86,7 +86,7 @@ impl Decoder {
                 topic: channel.topic.clone(),
                 message_type: channel.message_type.clone(),
                 log_time_ns: message.log_time_ns,
-                source,
+                cause: source,
             })
     }
 }
@@ -97,11 +97,11 @@ fn rewrap(e: &Arc<LogError>) -> LogError {
         LogError::Definition {
             topic,
             message_type,
-            source,
+            cause: source,
         } => LogError::Definition {
             topic: topic.clone(),
             message_type: message_type.clone(),
-            source: source.clone(),
+            cause: source.clone(),
         },
         LogError::MissingDefinition {
             topic,
@@ -121,7 +121,7 @@ fn compile(channel: &Channel, msg_path: Option<&MsgPath>) -> Result<Schema, LogE
     let definition_error = |source| LogError::Definition {
         topic: channel.topic.clone(),
         message_type: channel.message_type.clone(),
-        source: Arc::new(source),
+        cause: Arc::new(source),
     };
     let dialect_of_wire = if channel.message_encoding == "ros1" {
         Dialect::Ros1

@@ -8,13 +8,12 @@ use std::sync::Arc;
 #[derive(Debug, thiserror::Error)]
 pub enum LogError {
     /// The operating system refused a read.
-    #[error("{path}: {source}")]
+    #[error("{path}: {cause}")]
     Io {
         /// The file.
         path: PathBuf,
         /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// The path is none of the formats we read.
     #[error(
@@ -38,7 +37,7 @@ pub enum LogError {
         message: String,
     },
     /// The mcap crate rejected a record.
-    #[error("{path}: MCAP {what} at byte offset {offset}: {source}")]
+    #[error("{path}: MCAP {what} at byte offset {offset}: {cause}")]
     Mcap {
         /// The file.
         path: PathBuf,
@@ -47,26 +46,23 @@ pub enum LogError {
         /// Which record or chunk.
         what: String,
         /// The mcap crate's error.
-        #[source]
-        source: mcap::McapError,
+        cause: mcap::McapError,
     },
     /// A ROS1 bag reading error.
-    #[error("{path}: {source}")]
+    #[error("{path}: {cause}")]
     Ros1 {
         /// The file.
         path: PathBuf,
         /// The bag reader's error.
-        #[source]
-        source: quovla_rosbag1::Error,
+        cause: quovla_rosbag1::Error,
     },
     /// An SQLite error while reading a ROS2 `.db3` file.
-    #[error("{path}: sqlite: {source}")]
+    #[error("{path}: sqlite: {cause}")]
     Sqlite {
         /// The file.
         path: PathBuf,
         /// The SQLite error.
-        #[source]
-        source: rusqlite::Error,
+        cause: rusqlite::Error,
     },
     /// A ROS2 bag whose `metadata.yaml` or database content is not what rosbag2 writes.
     #[error("{path}: {message}")]
@@ -97,15 +93,14 @@ pub enum LogError {
         message: String,
     },
     /// A topic's message definition is missing or cannot be parsed.
-    #[error("topic {topic} ({message_type}): {source}")]
+    #[error("topic {topic} ({message_type}): {cause}")]
     Definition {
         /// The topic.
         topic: String,
         /// Its message type.
         message_type: String,
         /// What is wrong with the definition.
-        #[source]
-        source: Arc<quovla_rosmsg::DefinitionError>,
+        cause: Arc<quovla_rosmsg::DefinitionError>,
     },
     /// A topic has no embedded definition and no `--msg-path` was given.
     #[error(
@@ -119,7 +114,7 @@ pub enum LogError {
         message_type: String,
     },
     /// A payload does not match its definition.
-    #[error("topic {topic} ({message_type}), message at {log_time_ns} ns: {source}")]
+    #[error("topic {topic} ({message_type}), message at {log_time_ns} ns: {cause}")]
     Decode {
         /// The topic.
         topic: String,
@@ -128,14 +123,13 @@ pub enum LogError {
         /// The message's log time.
         log_time_ns: u64,
         /// What the decoder found.
-        #[source]
-        source: quovla_rosmsg::DecodeError,
+        cause: quovla_rosmsg::DecodeError,
     },
 }
 
 pub(crate) fn io_error(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> LogError + '_ {
     move |source| LogError::Io {
         path: path.to_path_buf(),
-        source,
+        cause: source,
     }
 }

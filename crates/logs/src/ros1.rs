@@ -63,7 +63,7 @@ impl Ros1Log {
         let mut bag = open_bag(path, &limits)?;
         let ros1_error = |source| LogError::Ros1 {
             path: path.to_path_buf(),
-            source,
+            cause: source,
         };
         // Chunk headers tell the compression; reading them is one small read per chunk.
         bag.load_chunk_headers().map_err(ros1_error)?;
@@ -129,7 +129,7 @@ impl Ros1Log {
             bag.into_messages(wanted).map(move |raw| {
                 let raw = raw.map_err(|source| LogError::Ros1 {
                     path: path.clone(),
-                    source,
+                    cause: source,
                 })?;
                 let channel = channels.get(&raw.connection).cloned().ok_or_else(|| {
                     LogError::UnknownChannel {
@@ -157,7 +157,7 @@ fn open_bag(
     Bag::open_with_limits(std::io::BufReader::new(file), limits.clone()).map_err(|source| {
         LogError::Ros1 {
             path: path.to_path_buf(),
-            source,
+            cause: source,
         }
     })
 }

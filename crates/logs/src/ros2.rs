@@ -360,7 +360,7 @@ impl Ros2Bag {
         }
         let sql_error = |source| LogError::Sqlite {
             path: listed.to_path_buf(),
-            source,
+            cause: source,
         };
         let conn = open_sqlite(readable).map_err(sql_error)?;
         if self.details.profile.is_none() {
@@ -614,7 +614,7 @@ fn sqlite_stream(
         .spawn(move || {
             let sql_error = |source| LogError::Sqlite {
                 path: thread_path.clone(),
-                source,
+                cause: source,
             };
             // Messages read but not yet sent; on an error they go out before it.
             let mut batch: Vec<Message> = Vec::with_capacity(BATCH_MESSAGES);

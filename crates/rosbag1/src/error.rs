@@ -119,15 +119,14 @@ pub enum Error {
         version: String,
     },
     /// The underlying reader failed.
-    #[error("I/O error reading {what} at {at}: {source}")]
+    #[error("I/O error reading {what} at {at}: {cause}")]
     Io {
         /// Where the read started.
         at: At,
         /// What was being read.
         what: &'static str,
         /// The reader's error.
-        #[source]
-        source: Arc<io::Error>,
+        cause: Arc<io::Error>,
     },
     /// The file (or a chunk's data) ends before something it declares.
     #[error(
@@ -254,7 +253,7 @@ impl Error {
         Error::Io {
             at,
             what,
-            source: Arc::new(source),
+            cause: Arc::new(source),
         }
     }
 }

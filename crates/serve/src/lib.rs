@@ -24,10 +24,10 @@ pub use server::{LogSink, ServeOptions, Server};
 pub enum ServeError {
     /// The address could not be bound or listened on.
     #[error("listening: {0}")]
-    Bind(#[source] std::io::Error),
+    Bind(std::io::Error),
     /// A thread could not be started.
     #[error("starting a thread: {0}")]
-    Thread(#[source] std::io::Error),
+    Thread(std::io::Error),
     /// Options that do not fit the policy.
     #[error("{0}")]
     Options(String),

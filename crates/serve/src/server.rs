@@ -550,7 +550,13 @@ enum RequestError {
     #[error("{0}")]
     Bad(String),
     #[error("connection: {0}")]
-    Socket(#[from] tungstenite::Error),
+    Socket(tungstenite::Error),
+}
+
+impl From<tungstenite::Error> for RequestError {
+    fn from(e: tungstenite::Error) -> Self {
+        RequestError::Socket(e)
+    }
 }
 
 /// A read or write that timed out (the socket timeouts) or was interrupted: try again.

@@ -11,13 +11,12 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// A file or folder could not be read or written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {cause}")]
     Io {
         /// The file or folder.
         path: PathBuf,
         /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// A file exists but its content is wrong (missing tensor, bad shape, bad JSON, …).
     #[error("{path}: {message}")]
@@ -43,13 +42,12 @@ pub enum Error {
         message: String,
     },
     /// A candle operation failed.
-    #[error("{context}: {source}")]
+    #[error("{context}: {cause}")]
     Candle {
         /// What was being done.
         context: String,
         /// candle's error.
-        #[source]
-        source: candle_core::Error,
+        cause: candle_core::Error,
     },
     /// The chunk dataset could not be read.
     #[error(transparent)]
@@ -78,13 +76,19 @@ pub enum Error {
     Model(#[from] quovla_model::ModelError),
     /// Norm stats could not be applied.
     #[error("norm stats: {0}")]
-    Stats(#[from] quovla_stats::StatsError),
+    Stats(quovla_stats::StatsError),
+}
+
+impl From<quovla_stats::StatsError> for Error {
+    fn from(e: quovla_stats::StatsError) -> Self {
+        Error::Stats(e)
+    }
 }
 
 impl From<quovla_atomic::AtomicError> for Error {
     fn from(e: quovla_atomic::AtomicError) -> Self {
         match e {
-            quovla_atomic::AtomicError::Io { path, source } => Error::Io { path, source },
+            quovla_atomic::AtomicError::Io { path, source } => Error::Io { path, cause: source },
             other => Error::Options(other.to_string()),
         }
     }
@@ -94,7 +98,7 @@ impl Error {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Error {
         Error::Io {
             path: path.into(),
-            source,
+            cause: source,
         }
     }
 
@@ -122,7 +126,7 @@ impl<T> CandleExt<T> for candle_core::Result<T> {
     fn ctx(self, context: impl FnOnce() -> String) -> Result<T> {
         self.map_err(|source| Error::Candle {
             context: context(),
-            source,
+            cause: source,
         })
     }
 }

@@ -167,7 +167,7 @@ impl ChunkInfo {
         let text = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
         let info: ChunkInfo = serde_json::from_slice(&text).map_err(|source| Error::Json {
             path: path.clone(),
-            source,
+            cause: source,
         })?;
         if info.format != CHUNK_FORMAT || info.format_version != CHUNK_FORMAT_VERSION {
             return Err(Error::format(

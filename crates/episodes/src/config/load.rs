@@ -29,7 +29,7 @@ impl ConvertConfig {
     pub fn load(path: &Path) -> Result<ConvertConfig, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
             path: path.to_path_buf(),
-            source,
+            cause: source,
         })?;
         Self::from_toml_str(&text, &path.display().to_string())
     }

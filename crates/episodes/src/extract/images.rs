@@ -190,7 +190,7 @@ impl Run<'_> {
                             path: self.path.clone(),
                             topic: plan.streams[j.stream].topic.clone(),
                             log_time_ns: j.log_t,
-                            source: e.clone(),
+                            cause: e.clone(),
                         })
                     }
                     Policy::Skip => {

@@ -59,7 +59,7 @@ pub fn extract_episodes(
 pub fn open(log_path: &Path, options: &ExtractOptions) -> Result<Log, EpisodeError> {
     quovla_logs::open_with(log_path, &options.open).map_err(|source| EpisodeError::Log {
         path: log_path.to_path_buf(),
-        source: Box::new(source),
+        cause: Box::new(source),
     })
 }
 
@@ -105,7 +105,7 @@ pub fn stream_episodes(
         .messages_on(Some(&topics))
         .map_err(|source| EpisodeError::Log {
             path: run.path.clone(),
-            source: Box::new(source),
+            cause: Box::new(source),
         })?;
     // Reading (chunk decompression) runs on its own thread, a bounded number of messages
     // ahead, so it overlaps with decoding, sync and the image batches. A plain thread, not a
@@ -126,7 +126,7 @@ pub fn stream_episodes(
             for item in rx {
                 let msg = item.map_err(|source| EpisodeError::Log {
                     path: run.path.clone(),
-                    source: Box::new(source),
+                    cause: Box::new(source),
                 })?;
                 run.message(&msg, sink)?;
             }

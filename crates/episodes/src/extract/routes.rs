@@ -135,7 +135,7 @@ impl Run<'_> {
             .schema(channel)
             .map_err(|source| EpisodeError::Log {
                 path: self.path.clone(),
-                source: Box::new(source),
+                cause: Box::new(source),
             })?;
         let field_err = |role: &str, field_path: &str, message: String| EpisodeError::FieldPath {
             path: self.path.clone(),

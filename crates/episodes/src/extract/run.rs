@@ -137,7 +137,7 @@ impl<'l> Run<'l> {
             .decode(msg)
             .map_err(|source| EpisodeError::Decode {
                 path: self.path.clone(),
-                source: Box::new(source),
+                cause: Box::new(source),
             })?;
 
         // Cuts first, so a marker message belongs to the episode it starts.

@@ -122,7 +122,7 @@ impl McapLog {
             path: self.path.clone(),
             offset,
             what: what.to_string(),
-            source,
+            cause: source,
         }
     }
 

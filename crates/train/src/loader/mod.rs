@@ -12,7 +12,7 @@
 //!
 //! **Resuming.** [`LoaderState`] (`epoch`, `cursor` = batches already taken in that epoch) is
 //! all the position there is: the order is recomputed from it, and augmentation draws from an
-//! [`Rng`] derived from (seed, epoch, position in the epoch, camera), not from a running
+//! [`Rng`](quovla_model::Rng) derived from (seed, epoch, position in the epoch, camera), not from a running
 //! stream, so a resumed loader yields exactly the batches an uninterrupted one would, and
 //! images decoded in parallel get the same draws whatever the thread schedule.
 //!
