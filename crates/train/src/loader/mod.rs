@@ -12,9 +12,9 @@
 //!
 //! **Resuming.** [`LoaderState`] (`epoch`, `cursor` = batches already taken in that epoch) is
 //! all the position there is: the order is recomputed from it, and augmentation draws from an
-//! [`Rng`](quovla_model::Rng) derived from (seed, epoch, position in the epoch, camera), not from a running
-//! stream, so a resumed loader yields exactly the batches an uninterrupted one would, and
-//! images decoded in parallel get the same draws whatever the thread schedule.
+//! [`Rng`](quovla_model::Rng) derived from (seed, epoch, position in the epoch, camera), not
+//! from a running stream, so a resumed loader yields exactly the batches an uninterrupted one
+//! would, and images decoded in parallel get the same draws whatever the thread schedule.
 //!
 //! **Images** (openpi's `preprocess_observation`, following its PyTorch port
 //! `preprocessing_pytorch.py`, with per-image draws as its JAX version's `vmap`): decode

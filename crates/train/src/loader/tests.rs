@@ -1,3 +1,5 @@
+//! The loaders over a small chunk dataset (6 episodes, two cameras) built once per test
+//! binary: epoch coverage, resuming, validation order, camera selection.
 #![allow(clippy::unwrap_used)]
 use std::collections::BTreeSet;
 
@@ -17,7 +19,7 @@ const LENGTHS: [usize; 6] = [5, 7, 4, 6, 8, 3];
 fn png(w: u32, h: u32, e: usize, f: usize) -> Bytes {
     use quovla_image::PngCompression;
     use quovla_image::{encode, OutputFormat};
-    let img = image::RgbImage::from_pixel(w, h, image::Rgb(color(e, f)));
+    let img = quovla_image::RgbImage::from_pixel(w, h, quovla_image::Rgb(color(e, f)));
     Bytes::from(encode(&img, OutputFormat::Png(PngCompression::Fast)).unwrap())
 }
 
