@@ -118,7 +118,10 @@ impl ChunkDataset {
     pub fn norm_stats(&self) -> Result<OpenpiNormStatsFile> {
         let path = layout::join(&self.root, &self.info.normalization.norm_stats_path);
         let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
-        serde_json::from_slice(&bytes).map_err(|source| Error::Json { path, cause: source })
+        serde_json::from_slice(&bytes).map_err(|source| Error::Json {
+            path,
+            cause: source,
+        })
     }
 
     /// Reads the rows of a split in batches (images only when asked).
