@@ -10,7 +10,7 @@
 
 use std::collections::BTreeMap;
 
-use image::RgbImage;
+use quovla_image::RgbImage;
 use quovla_train::policy::{CameraImage, Observation};
 use serde::Deserialize;
 

@@ -20,7 +20,7 @@ pub enum CameraImage {
     /// Encoded PNG/JPEG bytes (a dataset cell).
     Encoded(Vec<u8>),
     /// Decoded 8-bit RGB pixels of any size (a robot's or a simulator's array).
-    Rgb(image::RgbImage),
+    Rgb(quovla_image::RgbImage),
 }
 
 /// One observation as a robot gives it.

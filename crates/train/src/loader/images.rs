@@ -15,7 +15,10 @@ pub fn preprocess_image(bytes: &[u8], side: u32) -> std::result::Result<Vec<f32>
 }
 
 /// As [`preprocess_image`] for pixels already decoded (a policy server's arrays).
-pub fn preprocess_rgb(rgb: &image::RgbImage, side: u32) -> std::result::Result<Vec<f32>, String> {
+pub fn preprocess_rgb(
+    rgb: &quovla_image::RgbImage,
+    side: u32,
+) -> std::result::Result<Vec<f32>, String> {
     process_rgb(rgb, side, None)
 }
 
@@ -35,7 +38,7 @@ pub(super) fn process_image(
 
 /// Resize with padding, augment, scale: CHW values in `[-1, 1]`.
 fn process_rgb(
-    rgb: &image::RgbImage,
+    rgb: &quovla_image::RgbImage,
     side: u32,
     augment: Option<(&AugmentConfig, bool, Rng)>,
 ) -> std::result::Result<Vec<f32>, String> {
