@@ -88,7 +88,10 @@ impl From<quovla_stats::StatsError> for Error {
 impl From<quovla_atomic::AtomicError> for Error {
     fn from(e: quovla_atomic::AtomicError) -> Self {
         match e {
-            quovla_atomic::AtomicError::Io { path, source } => Error::Io { path, cause: source },
+            quovla_atomic::AtomicError::Io { path, source } => Error::Io {
+                path,
+                cause: source,
+            },
             other => Error::Options(other.to_string()),
         }
     }
