@@ -86,9 +86,9 @@ fn cuda(ordinal: usize) -> anyhow::Result<Device> {
 
 /// Runs `quovla train`.
 pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
-    // Each step frees and reallocates the same tensors: keep the memory (12–15 % a step).
+    // Each step frees and reallocates the same tensors: keep the memory (bench/README.md).
     crate::process::keep_freed_memory();
-    // One pool of worker threads, not two spinning against each other (15 % a step).
+    // One pool of worker threads, not two spinning against each other (bench/README.md).
     crate::process::share_one_pool();
     let config = TrainConfig::load(&args.config)?;
     let options = TrainOptions {

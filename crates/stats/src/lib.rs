@@ -68,10 +68,8 @@
 //!   serde_json writes in shortest round-trip form; this crate turns on serde_json's
 //!   `float_roundtrip` so reading a file back yields the same bits.
 //!
-//! Speed (2-core VM, shared): about 4 ns per value per pass on one core — 10 M frames ×
-//! 32 dims in under 3 s for both passes, about 17× faster than `np.quantile` + mean + std
-//! on the float64 data and 6× faster than on float32 (`cargo bench -p quovla-stats`
-//! measures both in one run).
+//! Speed: `cargo bench -p quovla-stats` measures both passes against `np.quantile` + mean +
+//! std in one run (bench/README.md, "Stats").
 //!
 //! # Shards and cores
 //!
