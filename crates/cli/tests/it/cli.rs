@@ -6,8 +6,9 @@
 
 use std::process::Output;
 
-mod common;
-use common::{quovla, repo};
+use quovla_testkit::TempDir;
+
+use crate::common::{quovla, repo};
 
 fn fixture(rel: &str) -> String {
     repo().join("fixtures").join(rel).display().to_string()
@@ -36,8 +37,8 @@ fn usage_errors_exit_2_and_help_exits_0() {
 
 #[test]
 fn bad_input_exits_1_naming_the_file() {
-    let dir = std::env::temp_dir().join(format!("quovla-cli-bad-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let scratch = TempDir::new("cli-bad");
+    let dir = scratch.path();
     let junk = dir.join("junk.mcap");
     std::fs::write(&junk, b"this is not a log at all").unwrap();
     let missing = dir.join("missing.bag");
@@ -74,7 +75,6 @@ fn bad_input_exits_1_naming_the_file() {
     let doc: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert!(doc["message_count"].as_u64().unwrap() < 384);
     assert!(stderr(&o).contains("damaged"), "{}", stderr(&o));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -204,7 +204,8 @@ fn images_come_out_as_base64_bytes() {
 /// A ROS2 bag without `message_definitions` (as Foxy/Galactic write them) needs `--msg-path`.
 #[test]
 fn bags_without_definitions_need_msg_path() {
-    let dir = std::env::temp_dir().join(format!("quovla-cli-foxy-{}", std::process::id()));
+    let scratch = TempDir::new("cli-foxy");
+    let dir = scratch.path();
     let bag = dir.join("bag");
     std::fs::create_dir_all(&bag).unwrap();
     let src = repo().join("fixtures/ros2/episode_000");
@@ -270,5 +271,4 @@ fn bags_without_definitions_need_msg_path() {
         "--json",
     ]);
     assert_eq!(stdout(&embedded), stdout(&o));
-    std::fs::remove_dir_all(&dir).unwrap();
 }

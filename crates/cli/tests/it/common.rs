@@ -1,6 +1,6 @@
 //! What the binary's integration tests share: running `quovla` and finding the repository.
-// Each test crate includes this module and uses a part of it.
-#![allow(dead_code)]
+// Each test module uses a part of it.
+#![allow(dead_code, clippy::unwrap_used)]
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

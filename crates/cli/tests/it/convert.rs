@@ -9,18 +9,12 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
-mod common;
-use common::{quovla, repo};
+use quovla_testkit::TempDir;
+
+use crate::common::{quovla, repo};
 
 fn s(p: &Path) -> String {
     p.display().to_string()
-}
-
-fn temp(tag: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("quovla-convert-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
 }
 
 /// Every file under `root` with its bytes, by relative path.
@@ -53,7 +47,8 @@ fn convert(output: &Path, extra: &[&str]) -> Output {
 
 #[test]
 fn converts_all_fixtures_deterministically_and_shards_merge_to_the_same_bytes() {
-    let dir = temp("det");
+    let scratch = TempDir::new("convert-det");
+    let dir = scratch.path();
     let single = dir.join("single");
     let o = convert(&single, &[]);
     assert_eq!(
@@ -132,12 +127,12 @@ fn converts_all_fixtures_deterministically_and_shards_merge_to_the_same_bytes() 
             "merged {path} differs from the single conversion"
         );
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn an_existing_dataset_is_kept_unless_overwrite() {
-    let dir = temp("overwrite");
+    let scratch = TempDir::new("convert-overwrite");
+    let dir = scratch.path();
     let target = dir.join("ds");
     std::fs::create_dir_all(&target).unwrap();
     std::fs::write(target.join("precious.txt"), b"keep me").unwrap();
@@ -162,17 +157,17 @@ fn an_existing_dataset_is_kept_unless_overwrite() {
     assert!(!target.join("precious.txt").exists());
     assert!(target.join("meta/info.json").is_file());
     // Nothing but the dataset is left beside it (no temporary folders).
-    let names: Vec<String> = std::fs::read_dir(&dir)
+    let names: Vec<String> = std::fs::read_dir(dir)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
     assert_eq!(names, ["ds"]);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn bad_configs_and_missing_topics_fail_cleanly_leaving_nothing() {
-    let dir = temp("bad");
+    let scratch = TempDir::new("convert-bad");
+    let dir = scratch.path();
     let base = std::fs::read_to_string(repo().join("fixtures/convert.toml")).unwrap();
     let cases = [
         (
@@ -214,7 +209,7 @@ fn bad_configs_and_missing_topics_fail_cleanly_leaving_nothing() {
         assert!(err.contains(needle), "{what}: {err}");
         assert!(!err.contains("panicked"), "{what}: {err}");
         assert!(!target.exists(), "{what}: something was left at the target");
-        let leftovers: Vec<_> = std::fs::read_dir(&dir)
+        let leftovers: Vec<_> = std::fs::read_dir(dir)
             .unwrap()
             .map(|e| e.unwrap().file_name())
             .collect();
@@ -237,12 +232,12 @@ fn bad_configs_and_missing_topics_fail_cleanly_leaving_nothing() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("cut.mcap"));
     assert!(!target.exists());
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn a_chunk_section_builds_the_chunk_dataset_too() {
-    let dir = temp("chunk");
+    let scratch = TempDir::new("convert-chunk");
+    let dir = scratch.path();
     let base = std::fs::read_to_string(repo().join("fixtures/convert.toml")).unwrap();
     let config = dir.join("c.toml");
     std::fs::write(
@@ -279,12 +274,12 @@ fn a_chunk_section_builds_the_chunk_dataset_too() {
         "{}",
         String::from_utf8_lossy(&o.stdout)
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn validate_chunk_and_stats_exit_codes() {
-    let dir = temp("codes");
+    let scratch = TempDir::new("convert-codes");
+    let dir = scratch.path();
     let ds = dir.join("ds");
     assert_eq!(
         quovla(&[
@@ -316,7 +311,7 @@ fn validate_chunk_and_stats_exit_codes() {
         Some(2)
     );
     // Not a dataset: 1.
-    assert_eq!(quovla(&["validate", &s(&dir)]).status.code(), Some(1));
+    assert_eq!(quovla(&["validate", &s(dir)]).status.code(), Some(1));
     // Action dim 7 does not fit max_dim 4: a clear error, nothing written.
     let o = quovla(&[
         "chunk",
@@ -362,5 +357,4 @@ fn validate_chunk_and_stats_exit_codes() {
         .unwrap()
         .iter()
         .any(|f| f["severity"] == "error" && f["feature"] == "action"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }

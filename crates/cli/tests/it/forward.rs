@@ -4,19 +4,12 @@
 #![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
+use quovla_testkit::TempDir;
 
-mod common;
-use common::quovla;
-
-fn dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("quovla-forward-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+use crate::common::quovla;
 
 /// Inputs for `tiny` (64-px images, horizon 50, 32 action dims), batch 2, one camera.
 fn inputs() -> HashMap<String, Tensor> {
@@ -74,8 +67,9 @@ fn run(dir: &Path, tensors: &HashMap<String, Tensor>) -> std::process::Output {
 
 #[test]
 fn a_fresh_tiny_model_runs_on_given_tensors() {
-    let d = dir("ok");
-    let o = run(&d, &inputs());
+    let scratch = TempDir::new("forward-ok");
+    let d = scratch.path();
+    let o = run(d, &inputs());
     assert_eq!(
         o.status.code(),
         Some(0),
@@ -96,7 +90,7 @@ fn a_fresh_tiny_model_runs_on_given_tensors() {
         .unwrap()
         .to_vec1::<f32>()
         .unwrap();
-    let o = run(&d, &inputs());
+    let o = run(d, &inputs());
     assert_eq!(o.status.code(), Some(0));
     let again = candle_core::safetensors::load(d.join("out.safetensors"), &Device::Cpu).unwrap();
     assert_eq!(
@@ -175,16 +169,17 @@ fn inputs_that_do_not_fit_are_clear_errors_and_write_nothing() {
         ),
     ];
     for (expect, mutate) in cases {
-        let d = dir("bad");
+        let scratch = TempDir::new("forward-bad");
+        let d = scratch.path();
         let mut t = inputs();
         mutate(&mut t);
-        let o = run(&d, &t);
+        let o = run(d, &t);
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(1), "{expect}: {err}");
         assert!(err.contains(expect), "{expect}: {err}");
         assert!(!err.contains("panicked"), "{err}");
         assert!(!d.join("out.safetensors").exists(), "{expect}: no output");
-        let leftovers: Vec<_> = std::fs::read_dir(&d)
+        let leftovers: Vec<_> = std::fs::read_dir(d)
             .unwrap()
             .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
             .filter(|n| n != "in.safetensors")
@@ -192,7 +187,8 @@ fn inputs_that_do_not_fit_are_clear_errors_and_write_nothing() {
         assert!(leftovers.is_empty(), "{leftovers:?}");
     }
     // Not a safetensors file at all; a model config that is neither a preset nor JSON.
-    let d = dir("junk");
+    let scratch = TempDir::new("forward-junk");
+    let d = scratch.path();
     std::fs::write(
         d.join("in.safetensors"),
         b"\x10\x00\x00\x00\x00\x00\x00\x00{junk",

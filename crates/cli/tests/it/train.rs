@@ -3,11 +3,11 @@
 //! bad configs fail naming the key.
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::path::{Path, PathBuf};
 
-use common::{quovla, repo};
+use quovla_testkit::TempDir;
+
+use crate::common::{quovla, repo};
 
 /// Runs `quovla` and asserts it succeeded, showing its stderr otherwise.
 fn quovla_ok(args: &[&str]) -> std::process::Output {
@@ -22,13 +22,6 @@ fn quovla_ok(args: &[&str]) -> std::process::Output {
 
 fn s(p: &Path) -> String {
     p.display().to_string()
-}
-
-fn temp(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("quovla-train-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
 }
 
 /// The fixtures converted and chunked (no augmentation randomness is involved in building).
@@ -64,9 +57,10 @@ fn config(root: &Path, dataset: &Path, run: &str, extra: &str) -> PathBuf {
 
 #[test]
 fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
-    let root = temp("resume");
-    let data = chunks(&root);
-    let straight = config(&root, &data, "straight", "");
+    let scratch = TempDir::new("train-resume");
+    let root = scratch.path();
+    let data = chunks(root);
+    let straight = config(root, &data, "straight", "");
     let out = quovla_ok(&["train", "--config", &s(&straight), "--quiet", "--json"]);
     let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(summary["steps"], 4);
@@ -75,7 +69,7 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
         v["action_mse"].as_f64().unwrap().is_finite() && v["baseline_mse"].as_f64().unwrap() > 0.0
     );
 
-    let split = config(&root, &data, "split", "");
+    let split = config(root, &data, "split", "");
     quovla_ok(&["train", "--config", &s(&split), "--quiet", "--stop-at", "2"]);
     assert!(root.join("split/checkpoints/step-000002").is_dir());
     assert!(!root.join("split/checkpoints/step-000004").exists());
@@ -156,7 +150,6 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
         err.contains("quovla.expert_prefix.layers.0.k_proj.weight") && err.contains("DESIGN §15"),
         "{err}"
     );
-    std::fs::remove_dir_all(&root).unwrap();
 }
 
 /// The model weights of checkpoint `step` of the run at `run`.
@@ -179,13 +172,14 @@ fn same_values(a: &candle_core::Tensor, b: &candle_core::Tensor) -> bool {
 
 #[test]
 fn frozen_parameters_stay_put_and_the_state_conditions_the_expert() {
-    let root = temp("frozen");
-    let data = chunks(&root);
+    let scratch = TempDir::new("train-frozen");
+    let root = scratch.path();
+    let data = chunks(root);
     let vision = "paligemma_with_expert.paligemma.model.vision_tower.";
     let extra = format!(
         "state_cond = true\nprompt_format = \"plain\"\nmax_token_len = 24\nfreeze = [{vision:?}]\n"
     );
-    let cfg = config(&root, &data, "frozen", &extra);
+    let cfg = config(root, &data, "frozen", &extra);
     quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
     let (a, b) = (
         checkpoint_weights(&root.join("frozen"), "step-000002"),
@@ -203,22 +197,22 @@ fn frozen_parameters_stay_put_and_the_state_conditions_the_expert() {
     );
     assert!(!same("action_in_proj.weight"));
 
-    let cfg = config(&root, &data, "nope", "freeze = [\"nope.\"]\n");
+    let cfg = config(root, &data, "nope", "freeze = [\"nope.\"]\n");
     let out = quovla(&["train", "--config", &s(&cfg), "--quiet"]);
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("nope."));
-    std::fs::remove_dir_all(&root).unwrap();
 }
 
 #[test]
 fn a_run_without_cameras_trains_everything_else_and_the_demo_switches_sample() {
-    let root = temp("nocam");
-    let data = chunks(&root);
+    let scratch = TempDir::new("train-nocam");
+    let root = scratch.path();
+    let data = chunks(root);
     // No camera: the vision tower has no path to the loss and is left untrained instead of
     // failing AdamW's every-parameter-has-a-gradient check. The demo's switches ride along.
     let extra = "cameras = []\nstate_cond = true\nprompt_format = \"plain\"\nmax_token_len = 24\n\
                  zero_action_padding = true\n[objective]\nstd_eps = 0.1\n";
-    let cfg = config(&root, &data, "nocam", extra);
+    let cfg = config(root, &data, "nocam", extra);
     quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
     let (a, b) = (
         checkpoint_weights(&root.join("nocam"), "step-000002"),
@@ -241,32 +235,31 @@ fn a_run_without_cameras_trains_everything_else_and_the_demo_switches_sample() {
         serde_json::from_str(&String::from_utf8_lossy(&out.stdout)).unwrap();
     assert!(doc["mse"].as_f64().unwrap().is_finite());
 
-    let cfg = config(&root, &data, "patch", "patch_size = 16\n");
+    let cfg = config(root, &data, "patch", "patch_size = 16\n");
     quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
-    let cfg = config(&root, &data, "badpatch", "patch_size = 24\n");
+    let cfg = config(root, &data, "badpatch", "patch_size = 24\n");
     let out = quovla(&["train", "--config", &s(&cfg), "--quiet"]);
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("patch_size"));
-    std::fs::remove_dir_all(&root).unwrap();
 }
 
 #[test]
 fn bad_train_configs_fail_naming_the_key() {
-    let root = temp("bad");
+    let scratch = TempDir::new("train-bad");
+    let root = scratch.path();
     let data = root.join("missing-dataset");
-    let cfg = config(&root, &data, "bad", "[quotient]\nbitz = 4\n");
+    let cfg = config(root, &data, "bad", "[quotient]\nbitz = 4\n");
     let out = quovla(&["train", "--config", &s(&cfg)]);
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bitz"), "{err}");
-    let cfg = config(&root, &data, "nodata", "");
+    let cfg = config(root, &data, "nodata", "");
     let out = quovla(&["train", "--config", &s(&cfg)]);
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("missing-dataset"));
     let out = quovla(&["train", "--config", &s(&cfg), "--device", "cuda:0"]);
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("cuda"));
-    std::fs::remove_dir_all(&root).unwrap();
 }
 
 /// Starts `quovla serve` on a free port; returns the child and its address.
@@ -333,9 +326,10 @@ fn a_served_policy_answers_as_it_samples_alone_and_in_batches() {
     use std::io::{Read, Write};
     use tungstenite::Message;
 
-    let root = temp("serve");
-    let data = chunks(&root);
-    let cfg = config(&root, &data, "run", "sample_steps = 3");
+    let scratch = TempDir::new("train-serve");
+    let root = scratch.path();
+    let data = chunks(root);
+    let cfg = config(root, &data, "run", "sample_steps = 3");
     quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
     let run = root.join("run");
 
@@ -504,5 +498,4 @@ fn a_served_policy_answers_as_it_samples_alone_and_in_batches() {
         .unwrap();
     assert!(exit.success(), "{exit:?}: {log}");
     assert!(log.contains("shut down; 3 requests (0 errors)"), "{log}");
-    std::fs::remove_dir_all(&root).unwrap();
 }
