@@ -1,8 +1,6 @@
 //! Writer and reader: layout, read-back, determinism, atomicity, file rolling, bad input.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use quovla_dataset::*;
 
 #[test]

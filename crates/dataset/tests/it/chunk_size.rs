@@ -3,12 +3,9 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-mod support;
-
-use common::TempDir;
+use crate::common::TempDir;
+use crate::support::*;
 use quovla_dataset::*;
-use support::*;
 
 #[test]
 fn chunk_dataset_is_at_most_twice_the_frame_state_and_actions() {

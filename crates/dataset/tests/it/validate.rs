@@ -3,15 +3,12 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-mod support;
-
 use std::path::{Path, PathBuf};
 
-use common::*;
+use crate::common::*;
+use crate::support::*;
 use quovla_dataset::chunk::{ChunkInfo, CHUNK_INFO_PATH};
 use quovla_dataset::*;
-use support::*;
 
 fn check(root: &Path) -> Report {
     validate(root, &ValidateOptions::default())

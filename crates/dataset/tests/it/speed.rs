@@ -1,15 +1,12 @@
 //! Throughput of chunk building and validation on a synthetic 100k-frame dataset: a
 //! measurement, not a test (DESIGN §8: speed is measured, never asserted). Run with
-//! `cargo test --release -p quovla-dataset --test speed -- --ignored --nocapture`.
+//! `cargo test --release -p quovla-dataset --test it speed:: -- --ignored --nocapture`.
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-mod support;
-
 use std::time::Instant;
 
-use common::TempDir;
+use crate::common::TempDir;
 use quovla_dataset::*;
 
 #[test]
@@ -18,7 +15,7 @@ fn chunk_and_validate_100k_frames() {
     let tmp = TempDir::new("speed");
     let frames = tmp.path().join("frames");
     // 200 episodes × 500 frames, 7-d state and action, no cameras.
-    support::write_robot(&frames, 200, |_| 500, 7);
+    crate::support::write_robot(&frames, 200, |_| 500, 7);
     let chunks = tmp.path().join("chunks");
     let t = Instant::now();
     let s = build_chunks(&frames, &chunks, &ChunkOptions::default()).unwrap();
@@ -32,7 +29,7 @@ fn chunk_and_validate_100k_frames() {
     let cr = validate(&chunks, &ValidateOptions::default());
     let chunk_v_s = t.elapsed().as_secs_f64();
     assert!(cr.is_ok(), "{:#?}", cr.findings);
-    let frame_bytes = support::frame_state_action_bytes(&frames);
+    let frame_bytes = crate::support::frame_state_action_bytes(&frames);
     eprintln!(
         "100000 rows: chunk {chunk_s:.2} s ({:.0} rows/s); validate frame {frame_s:.2} s ({:.0} rows/s); \
          validate chunk (with source) {chunk_v_s:.2} s ({:.0} rows/s); chunk data {:.1} B/row, \

@@ -3,12 +3,9 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-mod support;
-
 use std::path::PathBuf;
 
-use common::*;
+use crate::common::*;
 use quovla_dataset::*;
 
 #[test]
@@ -115,10 +112,10 @@ fn a_dataset_with_nan_gets_no_stats() {
     let tmp = TempDir::new("restats-nan");
     let root = tmp.path().join("ds");
     write_small(&root, WriteOptions::default());
-    let file = support::data_files(&root)[0].clone();
-    support::rewrite_parquet(&file, |name, c, _| {
+    let file = crate::support::data_files(&root)[0].clone();
+    crate::support::rewrite_parquet(&file, |name, c, _| {
         if name == STATE_KEY {
-            support::map_floats(c, |i, x| if i == 9 { f32::NAN } else { x })
+            crate::support::map_floats(c, |i, x| if i == 9 { f32::NAN } else { x })
         } else {
             c.clone()
         }

@@ -3,15 +3,12 @@
 
 #![allow(clippy::unwrap_used, clippy::needless_range_loop)]
 
-mod common;
-mod support;
-
 use std::path::PathBuf;
 
-use common::*;
+use crate::common::*;
+use crate::support::*;
 use quovla_dataset::chunk::*;
 use quovla_dataset::*;
-use support::*;
 
 fn all_rows(c: &ChunkDataset, split: Split, images: bool) -> Vec<ChunkRows> {
     c.read_rows(split, images).collect::<Result<_>>().unwrap()
@@ -442,20 +439,9 @@ fn missing_stats_are_a_clear_error_unless_recomputed() {
 /// trainer sees (needs `<repo>/.venv` with pyarrow, as the `pyarrow_layout` test).
 #[test]
 fn pyarrow_reads_the_chunk_dataset() {
-    let py = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
-    let ok = std::process::Command::new(&py)
-        .args(["-c", "import pyarrow"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "{} with pyarrow is missing",
-            py.display()
-        );
-        eprintln!("note: skipping the pyarrow check of the chunk dataset");
+    let Some(py) = quovla_testkit::venv_python(&["pyarrow"]) else {
         return;
-    }
+    };
     let tmp = TempDir::new("chunk-pyarrow");
     let frames = tmp.path().join("frames");
     write_small(&frames, WriteOptions::default());

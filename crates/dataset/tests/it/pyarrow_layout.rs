@@ -2,33 +2,16 @@
 //! (`tests/check_lerobot_layout.py`). Needs `<repo>/.venv` with pyarrow
 //! (`tests/requirements.txt`); without it the test fails under `CI`, else it skips with a note.
 
-mod common;
-
 use std::path::PathBuf;
 use std::process::Command;
 
-use common::*;
+use crate::common::*;
 use quovla_dataset::*;
 
+/// The venv's python with pyarrow; `None` with a note where it is missing, a failure under
+/// CI (quovla_testkit::prerequisite).
 fn python() -> Option<PathBuf> {
-    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let py = repo.join(".venv/bin/python");
-    let ok = Command::new(&py)
-        .args(["-c", "import pyarrow"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if ok {
-        return Some(py);
-    }
-    let msg = format!(
-        "{} with pyarrow is missing: python3.11 -m venv .venv && .venv/bin/pip install -r tests/requirements.txt",
-        py.display()
-    );
-    if std::env::var_os("CI").is_some() {
-        panic!("{msg}");
-    }
-    eprintln!("note: skipping the pyarrow layout check: {msg}");
-    None
+    quovla_testkit::venv_python(&["pyarrow"])
 }
 
 #[test]
