@@ -3,9 +3,7 @@
 
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use quovla_episodes::{EpisodeError, EpisodeOutcome, LogExtraction};
 
 const STATE: &str = r#"

@@ -214,109 +214,11 @@ fn fixtures() -> std::path::PathBuf {
 
 // --- The JSON Schema agrees with the parser ------------------------------------------------
 
-/// The subset of JSON Schema the convert schema uses: `type`, `properties`,
-/// `additionalProperties: false`, `required`, `items`, `enum`, `minimum`, `maximum`,
-/// `exclusiveMinimum`, `minItems`, `$ref` into `$defs`.
-fn validate(
-    schema: &serde_json::Value,
-    root: &serde_json::Value,
-    v: &serde_json::Value,
-    at: &str,
-) -> Vec<String> {
-    use serde_json::Value;
-    let schema = match schema.get("$ref").and_then(Value::as_str) {
-        Some(r) => {
-            let name = r.trim_start_matches("#/$defs/");
-            &root["$defs"][name]
-        }
-        None => schema,
-    };
-    let mut errs = Vec::new();
-    if let Some(t) = schema.get("type") {
-        let types: Vec<&str> = match t {
-            Value::String(s) => vec![s.as_str()],
-            Value::Array(a) => a.iter().filter_map(Value::as_str).collect(),
-            _ => vec![],
-        };
-        let ok = types.iter().any(|t| match *t {
-            "object" => v.is_object(),
-            "array" => v.is_array(),
-            "string" => v.is_string(),
-            "boolean" => v.is_boolean(),
-            "integer" => v.is_i64() || v.is_u64(),
-            "number" => v.is_number(),
-            _ => false,
-        });
-        if !ok {
-            errs.push(format!("{at}: type {types:?}, got {v}"));
-            return errs;
-        }
-    }
-    if let Some(e) = schema.get("enum").and_then(Value::as_array) {
-        if !e.contains(v) {
-            errs.push(format!("{at}: {v} not in {e:?}"));
-        }
-    }
-    if let (Some(min), Some(x)) = (schema.get("minimum").and_then(Value::as_f64), v.as_f64()) {
-        if x < min {
-            errs.push(format!("{at}: {x} < {min}"));
-        }
-    }
-    if let (Some(max), Some(x)) = (schema.get("maximum").and_then(Value::as_f64), v.as_f64()) {
-        if x > max {
-            errs.push(format!("{at}: {x} > {max}"));
-        }
-    }
-    if let (Some(min), Some(x)) = (
-        schema.get("exclusiveMinimum").and_then(Value::as_f64),
-        v.as_f64(),
-    ) {
-        if x <= min {
-            errs.push(format!("{at}: {x} <= {min}"));
-        }
-    }
-    if let Some(obj) = v.as_object() {
-        let props = schema.get("properties").and_then(Value::as_object);
-        for req in schema
-            .get("required")
-            .and_then(Value::as_array)
-            .into_iter()
-            .flatten()
-        {
-            if let Some(r) = req.as_str() {
-                if !obj.contains_key(r) {
-                    errs.push(format!("{at}: missing {r}"));
-                }
-            }
-        }
-        for (k, x) in obj {
-            match props.and_then(|p| p.get(k)) {
-                Some(s) => errs.extend(validate(s, root, x, &format!("{at}.{k}"))),
-                None if schema.get("additionalProperties") == Some(&Value::Bool(false)) => {
-                    errs.push(format!("{at}: unknown key {k}"))
-                }
-                None => {}
-            }
-        }
-    }
-    if let Some(arr) = v.as_array() {
-        if let Some(min) = schema.get("minItems").and_then(Value::as_u64) {
-            if (arr.len() as u64) < min {
-                errs.push(format!("{at}: fewer than {min} items"));
-            }
-        }
-        if let Some(items) = schema.get("items") {
-            for (i, x) in arr.iter().enumerate() {
-                errs.extend(validate(items, root, x, &format!("{at}[{i}]")));
-            }
-        }
-    }
-    errs
-}
-
+/// `schemas/convert.schema.json`, checked with the shared checker (quovla-testkit: `type`,
+/// `properties`, `additionalProperties: false`, `required`, `items`, `enum`, bounds,
+/// `minItems`, `$ref` into `$defs`).
 fn schema() -> serde_json::Value {
-    let text = std::fs::read_to_string(fixtures().join("../schemas/convert.schema.json")).unwrap();
-    serde_json::from_str(&text).unwrap()
+    quovla_testkit::schema::load("convert.schema.json")
 }
 
 fn toml_to_json(text: &str) -> serde_json::Value {
@@ -328,14 +230,14 @@ fn toml_to_json(text: &str) -> serde_json::Value {
 fn schema_accepts_the_fixture_config_and_every_default() {
     let schema = schema();
     let text = std::fs::read_to_string(fixtures().join("convert.toml")).unwrap();
-    let errs = validate(&schema, &schema, &toml_to_json(&text), "$");
+    let errs = quovla_testkit::schema::check(&schema, &toml_to_json(&text));
     assert!(errs.is_empty(), "{errs:#?}");
     // The fully defaulted config, serialized, uses every key the parser knows: the schema
     // must know each of them too.
     let c = ConvertConfig::from_toml_str(&text, "fixtures/convert.toml").unwrap();
     let mut full = serde_json::to_value(c.spec()).unwrap();
     strip_nulls(&mut full);
-    let errs = validate(&schema, &schema, &full, "$");
+    let errs = quovla_testkit::schema::check(&schema, &full);
     assert!(errs.is_empty(), "{errs:#?}");
     let reparsed: quovla_episodes::ConfigSpec = serde_json::from_value(full).unwrap();
     assert_eq!(&reparsed, c.spec());
@@ -353,7 +255,7 @@ fn schema_rejects_what_the_parser_rejects() {
         assert!(ConvertConfig::from_toml_str(&bad, "x").is_err());
         let v: Result<toml::Value, _> = toml::from_str(&bad);
         if let Ok(v) = v {
-            let errs = validate(&schema, &schema, &serde_json::to_value(v).unwrap(), "$");
+            let errs = quovla_testkit::schema::check(&schema, &serde_json::to_value(v).unwrap());
             assert!(
                 !errs.is_empty(),
                 "schema accepts what the parser refuses:\n{bad}"
