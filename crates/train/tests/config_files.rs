@@ -11,82 +11,12 @@ fn repo() -> PathBuf {
 }
 
 fn schema() -> Value {
-    let text = std::fs::read_to_string(repo().join("schemas/train.schema.json")).unwrap();
-    serde_json::from_str(&text).unwrap()
+    quovla_testkit::schema::load("train.schema.json")
 }
 
-/// The subset of JSON Schema the train schema uses.
-fn validate(schema: &Value, v: &Value, at: &str) -> Vec<String> {
-    let mut errs = Vec::new();
-    if let Some(t) = schema.get("type").and_then(Value::as_str) {
-        let ok = match t {
-            "object" => v.is_object(),
-            "array" => v.is_array(),
-            "string" => v.is_string(),
-            "boolean" => v.is_boolean(),
-            "integer" => v.is_i64() || v.is_u64(),
-            "number" => v.is_number(),
-            _ => false,
-        };
-        if !ok {
-            errs.push(format!("{at}: type {t}, got {v}"));
-            return errs;
-        }
-    }
-    if let Some(e) = schema.get("enum").and_then(Value::as_array) {
-        if !e.contains(v) {
-            errs.push(format!("{at}: {v} not in {e:?}"));
-        }
-    }
-    let bound = |k: &str| schema.get(k).and_then(Value::as_f64);
-    if let Some(x) = v.as_f64() {
-        if bound("minimum").is_some_and(|m| x < m)
-            || bound("maximum").is_some_and(|m| x > m)
-            || bound("exclusiveMinimum").is_some_and(|m| x <= m)
-            || bound("exclusiveMaximum").is_some_and(|m| x >= m)
-        {
-            errs.push(format!("{at}: {x} out of bounds"));
-        }
-    }
-    if let (Some(min), Some(s)) = (schema.get("minLength").and_then(Value::as_u64), v.as_str()) {
-        if (s.chars().count() as u64) < min {
-            errs.push(format!("{at}: shorter than {min}"));
-        }
-    }
-    if let Some(obj) = v.as_object() {
-        let props = schema.get("properties").and_then(Value::as_object);
-        for r in schema
-            .get("required")
-            .and_then(Value::as_array)
-            .into_iter()
-            .flatten()
-        {
-            if !obj.contains_key(r.as_str().unwrap()) {
-                errs.push(format!("{at}: missing {r}"));
-            }
-        }
-        for (k, x) in obj {
-            match props.and_then(|p| p.get(k)) {
-                Some(s) => errs.extend(validate(s, x, &format!("{at}.{k}"))),
-                None => errs.push(format!("{at}: key {k} is not in the schema")),
-            }
-        }
-    }
-    if let Some(arr) = v.as_array() {
-        if schema.get("uniqueItems") == Some(&Value::Bool(true)) {
-            for (i, x) in arr.iter().enumerate() {
-                if arr[..i].contains(x) {
-                    errs.push(format!("{at}[{i}]: duplicate"));
-                }
-            }
-        }
-        if let Some(items) = schema.get("items") {
-            for (i, x) in arr.iter().enumerate() {
-                errs.extend(validate(items, x, &format!("{at}[{i}]")));
-            }
-        }
-    }
-    errs
+/// The subset of JSON Schema the train schema uses, with the shared checker (quovla-testkit).
+fn validate(schema: &Value, v: &Value) -> Vec<String> {
+    quovla_testkit::schema::check(schema, v)
 }
 
 /// A value for every key of the schema: its default, else one that fits its type.
@@ -121,13 +51,13 @@ fn every_schema_key_is_accepted_and_every_struct_key_is_in_the_schema() {
     let schema = schema();
     let mut all = every_key(&schema);
     all["cameras"] = json!(["main", "wrist"]);
-    assert!(validate(&schema, &all, "").is_empty());
+    assert!(validate(&schema, &all).is_empty());
     // Schema ⊆ struct: deny_unknown_fields would refuse a key the struct lacks.
     let config = TrainConfig::from_toml_str(&json_to_toml(&all), "every-key.toml").unwrap();
     // Struct ⊆ schema: the config written back has only schema keys, with valid values.
     let back: toml::Value = toml::from_str(&config.to_toml()).unwrap();
     let back = serde_json::to_value(back).unwrap();
-    let errs = validate(&schema, &back, "");
+    let errs = validate(&schema, &back);
     assert!(errs.is_empty(), "{errs:#?}");
     // Every key of the struct was set, so both sides have the same key sets.
     fn keys(v: &Value, at: &str, out: &mut Vec<String>) {
@@ -212,7 +142,7 @@ fn committed_configs_parse_and_match_the_schema() {
         let c = TrainConfig::load(f).unwrap_or_else(|e| panic!("{e}"));
         let text = std::fs::read_to_string(f).unwrap();
         let v = serde_json::to_value(toml::from_str::<toml::Value>(&text).unwrap()).unwrap();
-        let errs = validate(&schema, &v, "");
+        let errs = validate(&schema, &v);
         assert!(errs.is_empty(), "{}: {errs:#?}", f.display());
         let name = f.file_stem().unwrap().to_str().unwrap();
         // Each ablation differs from the main setting where its name says.
