@@ -65,8 +65,11 @@ lint:
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
 
-rust-test:
-	$(CARGO) test --workspace
+## The venv first: the Rust tests' numpy and pyarrow checks run with its python (they fail
+## under CI, where `CI` is set, when it or the shared samples are missing; crates/testkit).
+## The test build also leaves target/debug/quovla, the binary peer-test and pi05-test run.
+rust-test: venv
+	QUOVLA_TEST_PYTHON=$(abspath $(PYTHON)) $(CARGO) test --workspace
 
 venv: $(VENV)/.installed
 
@@ -82,14 +85,16 @@ $(OPENPI_VENV)/.installed: tests/serve/requirements.txt
 	$(OPENPI_VENV)/bin/pip install --quiet --disable-pip-version-check -r tests/serve/requirements.txt
 	touch $@
 
+## The debug binary as the Rust tests build it (`cargo build -p quovla` would compile
+## candle, parquet and gemm a second time, with the build's feature set instead of the tests').
 peer-test: venv openpi-venv
-	$(CARGO) build -p quovla
+	$(CARGO) test --workspace --no-run
 	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla QUOVLA_OPENPI_PYTHON=$(OPENPI_VENV)/bin/python \
 		QUOVLA_SERVE_SOAK=$(SERVE_SOAK) $(PYTHON) -m pytest -q tests/peer
 
 ## quovla's model without the quotient block against LeRobot's PI05 (docs/pi05.md).
 pi05-test: pi05-venv
-	$(CARGO) build -p quovla
+	$(CARGO) test --workspace --no-run
 	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla $(PI05_VENV)/bin/python -m pytest -q tests/pi05
 
 pi05-venv: $(PI05_VENV)/.installed

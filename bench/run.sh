@@ -134,7 +134,7 @@ if [ "${SKIP_DATA:-0}" != 1 ]; then
   log "running stats (quovla-stats vs numpy, 10 M × 32)"
   "$CARGO" bench -p quovla-stats
   log "running chunk and validate speed (100k frames)"
-  "$CARGO" test --release -p quovla-dataset --test speed -- --ignored --nocapture
+  "$CARGO" test --release -p quovla-dataset --test it speed:: -- --ignored --nocapture
 fi
 
 if [ "${SKIP_TRAIN:-0}" != 1 ]; then

@@ -81,11 +81,14 @@ pub fn sample(rel: &str) -> Option<PathBuf> {
     )
 }
 
-/// The repository venv's python (`<repo>/.venv/bin/python`) when it can import every module
-/// in `modules` (e.g. `["pyarrow"]`), else `None` under the [`prerequisite`] rule.
+/// The repository venv's python (`<repo>/.venv/bin/python`, or `QUOVLA_TEST_PYTHON` where
+/// that is set: `make rust-test` sets it to its `$(VENV)`) when it can import every module in
+/// `modules` (e.g. `["pyarrow"]`), else `None` under the [`prerequisite`] rule.
 #[track_caller]
 pub fn venv_python(modules: &[&str]) -> Option<PathBuf> {
-    let py = repo().join(".venv/bin/python");
+    let py = std::env::var_os("QUOVLA_TEST_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo().join(".venv/bin/python"));
     let imports = if modules.is_empty() {
         "pass".to_string()
     } else {
