@@ -114,7 +114,10 @@ impl From<quovla_atomic::AtomicError> for Error {
             quovla_atomic::AtomicError::NoFileName(path) => {
                 Error::Spec(format!("{}: target has no file name", path.display()))
             }
-            quovla_atomic::AtomicError::Io { path, source } => Error::Io { path, cause: source },
+            quovla_atomic::AtomicError::Io { path, source } => Error::Io {
+                path,
+                cause: source,
+            },
         }
     }
 }

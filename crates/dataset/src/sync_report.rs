@@ -38,9 +38,10 @@ impl SyncReportFile {
     pub fn read(root: &Path) -> Result<SyncReportFile> {
         let path = root.join(SYNC_REPORT_PATH);
         match std::fs::read(&path) {
-            Ok(bytes) => {
-                serde_json::from_slice(&bytes).map_err(|source| Error::Json { path, cause: source })
-            }
+            Ok(bytes) => serde_json::from_slice(&bytes).map_err(|source| Error::Json {
+                path,
+                cause: source,
+            }),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(SyncReportFile::default()),
             Err(e) => Err(Error::io(path, e)),
         }
