@@ -5,8 +5,10 @@
 //! and message fields to the features `observation.state`, `action` and
 //! `observation.images.<name>`; time sync at a fixed fps or at a reference topic's messages,
 //! every stream sampled *as of* the frame time (never from the future, never older than its
-//! `max_age`); episode cuts (one per log, markers, gaps); task prompts; and camera images
-//! decoded, resized with openpi's `resize_with_pad` and encoded as PNG or JPEG, in parallel.
+//! `max_age`); episode cuts (one per log, markers, gaps); task prompts; and camera messages
+//! turned into frames in parallel (decoded, resized with openpi's `resize_with_pad` and encoded
+//! by `quovla-image`, re-exported as [`image`]). The ordered pipeline that writes a dataset from
+//! many logs is `quovla-convert`.
 //!
 //! ```no_run
 //! use quovla_episodes::{extract_episodes, ConvertConfig, ExtractOptions};
