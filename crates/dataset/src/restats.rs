@@ -556,11 +556,11 @@ pub fn restats(root: &Path) -> Result<RestatsSummary> {
     }
     let bytes = stats.to_stats_json(&keep);
     let stats_changed = std::fs::read(&stats_path).ok().as_deref() != Some(&bytes[..]);
-    replace_file(&stats_path, &bytes)?;
+    quovla_atomic::replace_file_bytes(&stats_path, &bytes)?;
     let norm_stats_path = match stats.norm_stats() {
         Some(n) => {
             let p = layout::join(root, NORM_STATS_PATH);
-            replace_file(&p, &norm_stats_json(&n))?;
+            quovla_atomic::replace_file_bytes(&p, &norm_stats_json(&n))?;
             Some(p)
         }
         None => None,
@@ -588,11 +588,6 @@ pub fn degenerate_dims(s: &FeatureStats) -> Vec<usize> {
         .filter(|(_, (lo, hi))| quovla_stats::is_degenerate(**lo, **hi))
         .map(|(d, _)| d)
         .collect()
-}
-
-/// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
-pub(crate) fn replace_file(path: &Path, bytes: &[u8]) -> Result<()> {
-    Ok(quovla_atomic::replace_file_bytes(path, bytes)?)
 }
 
 #[cfg(test)]

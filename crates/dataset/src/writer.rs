@@ -591,10 +591,10 @@ impl DatasetWriter {
             features: self.features.clone(),
             extra: Default::default(),
         };
-        write_file(
+        Ok(quovla_atomic::write_synced(
             &layout::join(&self.tmp, layout::INFO_PATH),
             &info.to_json_bytes(),
-        )
+        )?)
     }
 
     /// Dataset-wide stats per feature. Float columns get `quovla-stats`' second pass over
@@ -669,9 +669,9 @@ impl DatasetWriter {
         // serde_json's map sorts keys; LeRobot's order is arbitrary (a set), so sorted is fine
         // and stable.
         let bytes = layout::to_pretty_json(&serde_json::Value::Object(m));
-        write_file(&layout::join(&self.tmp, layout::STATS_PATH), &bytes)?;
+        quovla_atomic::write_synced(&layout::join(&self.tmp, layout::STATS_PATH), &bytes)?;
         if let Some(norm) = crate::restats::norm_stats_from(state.as_ref(), action.as_ref()) {
-            write_file(
+            quovla_atomic::write_synced(
                 &layout::join(&self.tmp, crate::restats::NORM_STATS_PATH),
                 &crate::restats::norm_stats_json(&norm),
             )?;
@@ -877,8 +877,4 @@ fn write_parquet(
         .into_inner()
         .map_err(|e| Error::io(path, e.into_error()))?;
     f.sync_all().map_err(|e| Error::io(path, e))
-}
-
-fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
-    Ok(quovla_atomic::write_synced(path, bytes)?)
 }

@@ -121,14 +121,6 @@ pub fn dataset_norm_stats(dataset: &quovla_dataset::ChunkDataset) -> PathBuf {
         .join(&dataset.info().normalization.norm_stats_path)
 }
 
-fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
-    Ok(quovla_atomic::write_synced(path, bytes)?)
-}
-
-fn sync_file(path: &Path) -> Result<()> {
-    Ok(quovla_atomic::sync_file(path)?)
-}
-
 /// Writes the checkpoint of `state.step` under `<output>/checkpoints/` and returns its
 /// folder. `model` are the named tensors to save (names unique); `norm_stats` is the file to
 /// copy (see [`dataset_norm_stats`]); `shape` the data shape the model was built for. The
@@ -166,17 +158,17 @@ pub fn save(
         let model_path = tmp.join(MODEL_FILE);
         candle_core::safetensors::save(&map, &model_path)
             .map_err(|e| Error::format(&model_path, e.to_string()))?;
-        sync_file(&model_path)?;
+        quovla_atomic::sync_file(&model_path)?;
         let opt_path = tmp.join(OPTIMIZER_FILE);
         optimizer.save(&opt_path)?;
-        sync_file(&opt_path)?;
+        quovla_atomic::sync_file(&opt_path)?;
         let meta = OptimizerMeta { step: state.step };
-        write_synced(&tmp.join(OPTIMIZER_JSON), &json_bytes(&meta)?)?;
-        write_synced(&tmp.join(CONFIG_FILE), config.to_toml().as_bytes())?;
+        quovla_atomic::write_synced(&tmp.join(OPTIMIZER_JSON), &json_bytes(&meta)?)?;
+        quovla_atomic::write_synced(&tmp.join(CONFIG_FILE), config.to_toml().as_bytes())?;
         let stats = std::fs::read(norm_stats).map_err(|e| Error::io(norm_stats, e))?;
-        write_synced(&tmp.join(NORM_STATS_FILE), &stats)?;
-        write_synced(&tmp.join(STATE_FILE), &json_bytes(state)?)?;
-        write_synced(&tmp.join(POLICY_FILE), &json_bytes(shape)?)?;
+        quovla_atomic::write_synced(&tmp.join(NORM_STATS_FILE), &stats)?;
+        quovla_atomic::write_synced(&tmp.join(STATE_FILE), &json_bytes(state)?)?;
+        quovla_atomic::write_synced(&tmp.join(POLICY_FILE), &json_bytes(shape)?)?;
         Ok(())
     })();
     // On an error `staged` is dropped, which removes the folder.

@@ -73,17 +73,19 @@ pub fn build_chunks(
 
     let staged = quovla_atomic::StagedDir::create(target, o.overwrite).map_err(Error::from)?;
     let root = staged.path().to_path_buf();
-    write_file(
+    quovla_atomic::write_synced(
         &layout::join(&root, CHUNK_NORM_STATS_PATH),
         &plan.norm_bytes,
-    )?;
+    )
+    .map_err(Error::from)?;
     let written = write_rows(&ds, &plan, &root, o)?;
     check_every_episode_written(&ds, &plan, &written)?;
     let info = chunk_info(&ds, source, &plan, &written, o)?;
-    write_file(
+    quovla_atomic::write_synced(
         &layout::join(&root, CHUNK_INFO_PATH),
         &layout::to_pretty_json(&info),
-    )?;
+    )
+    .map_err(Error::from)?;
     let all_files: Vec<String> = written
         .files
         .train
@@ -211,10 +213,6 @@ fn vector_feature(
         .filter(|n| n.len() == dim)
         .unwrap_or_else(|| (0..dim).map(|i| format!("{key}.{i}")).collect());
     Ok((dim, names))
-}
-
-fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
-    Ok(quovla_atomic::write_synced(path, bytes)?)
 }
 
 /// What [`write_rows`] wrote.
