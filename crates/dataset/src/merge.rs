@@ -198,13 +198,6 @@ mod tests {
     use super::*;
     use std::collections::BTreeMap;
 
-    fn scratch(tag: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("quovla-merge-{tag}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).expect("scratch folder");
-        dir
-    }
-
     fn spec() -> DatasetSpec {
         DatasetSpec {
             fps: 10,
@@ -278,7 +271,7 @@ mod tests {
 
     #[test]
     fn merged_shards_are_byte_identical_to_one_dataset() {
-        let dir = scratch("identity");
+        let dir = quovla_testkit::TempDir::new("merge-identity");
         write(&dir.join("single"), 0..5);
         write(&dir.join("a"), 0..2);
         write(&dir.join("b"), 2..5);
@@ -293,12 +286,11 @@ mod tests {
         for (path, bytes) in &single {
             assert!(merged[path] == *bytes, "{} differs", path.display());
         }
-        std::fs::remove_dir_all(&dir).expect("cleanup");
     }
 
     #[test]
     fn shards_of_different_configs_are_refused_and_nothing_is_written() {
-        let dir = scratch("mismatch");
+        let dir = quovla_testkit::TempDir::new("merge-mismatch");
         write(&dir.join("a"), 0..2);
         let mut other = spec();
         other.fps = 20;
@@ -311,6 +303,5 @@ mod tests {
         assert!(err.to_string().contains("differ"), "{err}");
         assert!(!dir.join("merged").exists());
         assert!(merge(&[], &dir.join("merged"), false).is_err());
-        std::fs::remove_dir_all(&dir).expect("cleanup");
     }
 }
