@@ -3,8 +3,11 @@
 
 use bytes::Bytes;
 
+use std::collections::HashMap;
+
 use crate::codec::{av1, h264, VideoCodec};
 use crate::error::VideoError;
+use crate::mp4::read::{decode_run, plan_runs, Track, TrackSample};
 use crate::yuv::rgb_to_yuv420;
 
 /// How frames are compressed.
@@ -72,6 +75,61 @@ impl Segment {
     /// Compressed bytes of all samples.
     pub fn bytes(&self) -> u64 {
         self.samples.iter().map(|s| s.data.len() as u64).sum()
+    }
+
+    /// Decodes the frames at `indices` (any order, repeats allowed) into packed RGB8.
+    pub fn frames(&self, indices: &[usize]) -> Result<Vec<Vec<u8>>, VideoError> {
+        let path = std::path::Path::new("<segment>");
+        let track = Track {
+            codec: self.codec,
+            width: self.width,
+            height: self.height,
+            timescale: 1,
+            config: self.config.clone(),
+            samples: self
+                .samples
+                .iter()
+                .enumerate()
+                .map(|(i, s)| TrackSample {
+                    offset: 0,
+                    size: s.data.len() as u32,
+                    pts: i as i64,
+                    keyframe: s.keyframe,
+                })
+                .collect(),
+            last_duration: 1,
+        };
+        let mut needed: Vec<usize> = indices.to_vec();
+        needed.sort_unstable();
+        needed.dedup();
+        if let Some(&i) = needed.last().filter(|&&i| i >= self.samples.len()) {
+            return Err(VideoError::format(
+                path,
+                format!("no frame {i} in a segment of {}", self.samples.len()),
+            ));
+        }
+        let mut out = HashMap::new();
+        for run in plan_runs(&track.samples, &needed, path)? {
+            decode_run(
+                &track,
+                path,
+                &mut |i| Ok(self.samples[i].data.to_vec()),
+                run,
+                &needed,
+                &mut out,
+            )?;
+        }
+        indices
+            .iter()
+            .map(|i| {
+                out.get(i).cloned().ok_or_else(|| VideoError::Decode {
+                    path: path.to_path_buf(),
+                    sample: *i,
+                    codec: self.codec.name(),
+                    message: "the decoder gave no frame for it".into(),
+                })
+            })
+            .collect()
     }
 }
 

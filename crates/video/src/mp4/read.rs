@@ -3,6 +3,7 @@
 //! times. Only `moov` is read into memory, and only after its size is checked against the
 //! file; sample data is read on demand.
 
+use std::collections::HashMap;
 use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
@@ -202,8 +203,22 @@ impl VideoFile {
                 _ => runs.push((start, s)),
             }
         }
+        let track = &self.track;
+        let (path, file) = (&self.path, &mut self.file);
         for (start, end) in runs {
-            self.decode_run(start, end, &needed, &mut decoded)?;
+            decode_run(
+                track,
+                path,
+                &mut |i| {
+                    let s = track.samples[i];
+                    let mut buf = vec![0u8; s.size as usize];
+                    read_exact_at(file, path, s.offset, &mut buf)?;
+                    Ok(buf)
+                },
+                (start, end),
+                &needed,
+                &mut decoded,
+            )?;
         }
         wanted
             .iter()
@@ -216,70 +231,6 @@ impl VideoFile {
                 })
             })
             .collect()
-    }
-
-    /// Decodes samples `start..=end` in decode order and keeps the RGB of those in `needed`.
-    fn decode_run(
-        &mut self,
-        start: usize,
-        end: usize,
-        needed: &[usize],
-        out: &mut std::collections::HashMap<usize, Vec<u8>>,
-    ) -> Result<(), VideoError> {
-        let codec = self.track.codec;
-        let path = self.path.clone();
-        let err = |sample: usize, message: String| VideoError::Decode {
-            path: path.clone(),
-            sample,
-            codec: codec.name(),
-            message,
-        };
-        let mut decoder = Decoder::new(codec, &self.track.config).map_err(|m| err(start, m))?;
-        let mut frames = Vec::new();
-        for i in start..=end {
-            let data = self.read_sample(i)?;
-            frames.extend(decoder.decode(&data).map_err(|m| err(i, m))?);
-        }
-        frames.extend(decoder.flush().map_err(|m| err(end, m))?);
-        // The decoder emits presentation order: the k-th frame out is the k-th earliest fed.
-        let mut fed: Vec<usize> = (start..=end).collect();
-        fed.sort_by_key(|&i| (self.track.samples[i].pts, i));
-        if frames.len() != fed.len() {
-            return Err(err(
-                start,
-                format!(
-                    "{} samples from {start} gave {} frames",
-                    fed.len(),
-                    frames.len()
-                ),
-            ));
-        }
-        for (frame, i) in frames.into_iter().zip(fed) {
-            if needed.binary_search(&i).is_err() || out.contains_key(&i) {
-                continue;
-            }
-            if (frame.width, frame.height)
-                != (self.track.width as usize, self.track.height as usize)
-            {
-                return Err(err(
-                    i,
-                    format!(
-                        "a {}×{} frame in a {}×{} track",
-                        frame.width, frame.height, self.track.width, self.track.height
-                    ),
-                ));
-            }
-            let (cw, _) = crate::yuv::Yuv420::chroma_size(frame.width, frame.height);
-            let rgb = yuv420_to_rgb(
-                [&frame.y, &frame.u, &frame.v],
-                [frame.width, cw, cw],
-                frame.width,
-                frame.height,
-            )
-            .ok_or_else(|| err(i, "decoded planes shorter than the frame".into()))?;
-            out.insert(i, rgb);
-        }
-        Ok(())
     }
 
     /// The samples shown in `[from_s, to_s)` seconds (half a frame's slack at both ends) as a
@@ -325,6 +276,92 @@ impl VideoFile {
             samples,
         })
     }
+}
+
+/// Decodes samples `start..=end` of `track` in decode order (`read` gives each sample's bytes)
+/// and keeps the RGB of those in `needed` (sorted).
+pub(crate) fn decode_run(
+    track: &Track,
+    path: &Path,
+    read: &mut dyn FnMut(usize) -> Result<Vec<u8>, VideoError>,
+    (start, end): (usize, usize),
+    needed: &[usize],
+    out: &mut HashMap<usize, Vec<u8>>,
+) -> Result<(), VideoError> {
+    let codec = track.codec;
+    let err = |sample: usize, message: String| VideoError::Decode {
+        path: path.to_path_buf(),
+        sample,
+        codec: codec.name(),
+        message,
+    };
+    let mut decoder = Decoder::new(codec, &track.config).map_err(|m| err(start, m))?;
+    let mut frames = Vec::new();
+    for i in start..=end {
+        let data = read(i)?;
+        frames.extend(decoder.decode(&data).map_err(|m| err(i, m))?);
+    }
+    frames.extend(decoder.flush().map_err(|m| err(end, m))?);
+    // The decoder emits presentation order: the k-th frame out is the k-th earliest fed.
+    let mut fed: Vec<usize> = (start..=end).collect();
+    fed.sort_by_key(|&i| (track.samples[i].pts, i));
+    if frames.len() != fed.len() {
+        return Err(err(
+            start,
+            format!(
+                "{} samples from {start} gave {} frames",
+                fed.len(),
+                frames.len()
+            ),
+        ));
+    }
+    for (frame, i) in frames.into_iter().zip(fed) {
+        if needed.binary_search(&i).is_err() || out.contains_key(&i) {
+            continue;
+        }
+        if (frame.width, frame.height) != (track.width as usize, track.height as usize) {
+            return Err(err(
+                i,
+                format!(
+                    "a {}×{} frame in a {}×{} track",
+                    frame.width, frame.height, track.width, track.height
+                ),
+            ));
+        }
+        let (cw, _) = crate::yuv::Yuv420::chroma_size(frame.width, frame.height);
+        let rgb = yuv420_to_rgb(
+            [&frame.y, &frame.u, &frame.v],
+            [frame.width, cw, cw],
+            frame.width,
+            frame.height,
+        )
+        .ok_or_else(|| err(i, "decoded planes shorter than the frame".into()))?;
+        out.insert(i, rgb);
+    }
+    Ok(())
+}
+
+/// Decode runs for the samples `needed` (sorted): each from the keyframe at or before it,
+/// overlapping runs joined.
+pub(crate) fn plan_runs(
+    samples: &[TrackSample],
+    needed: &[usize],
+    path: &Path,
+) -> Result<Vec<(usize, usize)>, VideoError> {
+    let mut runs: Vec<(usize, usize)> = Vec::new();
+    for &s in needed {
+        let start = samples[..=s]
+            .iter()
+            .rposition(|x| x.keyframe)
+            .ok_or_else(|| {
+                VideoError::format(path, format!("sample {s} has no keyframe before it"))
+            })?;
+        match runs.last_mut() {
+            Some((_, end)) if start <= *end + 1 => *end = s,
+            _ => runs.push((start, s)),
+        }
+    }
+    Ok(runs)
 }
 
 /// Walks the top-level boxes by their headers and loads `moov`.

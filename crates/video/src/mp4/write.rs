@@ -10,9 +10,16 @@ use crate::codec::VideoCodec;
 use crate::error::VideoError;
 use crate::segment::Segment;
 
-/// Media ticks per frame: the track's timescale is `fps × TICKS_PER_FRAME` (as ffmpeg picks
-/// for constant-rate video), so frame `i` is presented at exactly `i / fps` seconds.
-pub(crate) const TICKS_PER_FRAME: u32 = 512;
+/// The track's timescale for `fps`, as ffmpeg's MP4 muxer picks it: `fps` doubled until it is
+/// at least 10000 (10 fps → 10240, 30 fps → 15360). Each frame lasts `timescale / fps` ticks, a
+/// power of two, so frame `i` is presented at exactly `i / fps` seconds.
+pub(crate) fn timescale_for(fps: u32) -> u32 {
+    let mut t = fps;
+    while t < 10_000 {
+        t *= 2;
+    }
+    t
+}
 
 /// The movie header's timescale (milliseconds).
 const MOVIE_TIMESCALE: u32 = 1000;
@@ -57,7 +64,7 @@ impl Mp4Writer {
         fps: u32,
     ) -> Result<Self, VideoError> {
         let io = |e| VideoError::io(path, e);
-        if fps == 0 || fps > u32::MAX / TICKS_PER_FRAME || width > 0xffff || height > 0xffff {
+        if fps == 0 || fps > 1_000_000 || width > 0xffff || height > 0xffff {
             return Err(VideoError::Encode {
                 codec: codec.name(),
                 message: format!("cannot write {width}×{height} at {fps} fps"),
@@ -178,8 +185,9 @@ impl Mp4Writer {
 
     fn moov(&self) -> Vec<u8> {
         let n = self.sizes.len() as u64;
-        let timescale = self.fps * TICKS_PER_FRAME;
-        let media_duration = n * u64::from(TICKS_PER_FRAME);
+        let timescale = timescale_for(self.fps);
+        let ticks_per_frame = timescale / self.fps;
+        let media_duration = n * u64::from(ticks_per_frame);
         let movie_duration = (n * u64::from(MOVIE_TIMESCALE)).div_ceil(u64::from(self.fps));
         let mut moov = Vec::new();
         put_full_box(&mut moov, b"mvhd", 1, 0, &mvhd(movie_duration));
@@ -225,7 +233,7 @@ impl Mp4Writer {
         if n > 0 {
             stts.extend_from_slice(&1u32.to_be_bytes());
             stts.extend_from_slice(&n.to_be_bytes());
-            stts.extend_from_slice(&TICKS_PER_FRAME.to_be_bytes());
+            stts.extend_from_slice(&(timescale_for(self.fps) / self.fps).to_be_bytes());
         } else {
             stts.extend_from_slice(&0u32.to_be_bytes());
         }

@@ -110,6 +110,12 @@ fn both_codecs_round_trip_every_frame_at_its_timestamp() {
         )
         .expect("re-encode");
         assert_eq!(seg, b, "{codec}: copied segment differs from the encoder's");
+        // A segment in memory decodes to the same frames as the file.
+        assert_eq!(
+            seg.frames(&[3, 0]).expect("segment frames"),
+            vec![got[10].clone(), got[7].clone()]
+        );
+        assert!(seg.frames(&[5]).is_err());
     }
 }
 
