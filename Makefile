@@ -13,7 +13,7 @@ PI05_VENV ?= .venv-pi05
 PYTHON := $(VENV)/bin/python
 FIXTURES := fixtures
 
-.PHONY: all build test rust-test peer-test pi05-test pi05-venv lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench sim sim-quick sim-test sim-venv
+.PHONY: all build test rust-test peer-test pi05-test video-test pi05-venv lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench sim sim-quick sim-test sim-venv
 OUT ?= out
 QUOVLA := $${CARGO_TARGET_DIR:-target}/release/quovla
 
@@ -59,7 +59,7 @@ serve: build
 	$(QUOVLA) serve --checkpoint $(OUT)/demo-run
 
 ## Everything CI checks: formatting, lints, Rust tests, and the peer tests against Python readers/writers.
-test: lint rust-test peer-test pi05-test sim-test
+test: lint rust-test peer-test pi05-test video-test sim-test
 
 lint:
 	$(CARGO) fmt --all -- --check
@@ -96,6 +96,11 @@ peer-test: venv openpi-venv
 pi05-test: pi05-venv
 	$(CARGO) test --workspace --no-run
 	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla $(PI05_VENV)/bin/python -m pytest -q tests/pi05
+
+## quovla's video cameras against LeRobot 0.4.4 and PyAV, both ways, in the PI05 venv (tests/video/README.md).
+video-test: pi05-venv
+	$(CARGO) test --workspace --no-run
+	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla HF_HUB_OFFLINE=1 $(PI05_VENV)/bin/python -m pytest -q tests/video
 
 pi05-venv: $(PI05_VENV)/.installed
 
