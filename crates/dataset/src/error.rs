@@ -72,6 +72,9 @@ pub enum Error {
         /// What is wrong.
         message: String,
     },
+    /// A video file could not be written, read or decoded (the error names the file).
+    #[error(transparent)]
+    Video(#[from] quovla_video::VideoError),
 }
 
 /// Result with this crate's [`Error`].

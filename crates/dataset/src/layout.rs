@@ -17,7 +17,7 @@ pub const CODEBASE_VERSION: &str = "v3.0";
 pub const DEFAULT_CHUNK_SIZE: u32 = 1000;
 /// LeRobot's default `data_files_size_in_mb`.
 pub const DEFAULT_DATA_FILE_SIZE_IN_MB: u32 = 100;
-/// LeRobot's default `video_files_size_in_mb` (written although we write no videos).
+/// LeRobot's default `video_files_size_in_mb`: a video file rolls over at this size.
 pub const DEFAULT_VIDEO_FILE_SIZE_IN_MB: u32 = 200;
 /// `info.json`, relative to the dataset root.
 pub const INFO_PATH: &str = "meta/info.json";
@@ -34,6 +34,9 @@ pub const DEFAULT_DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_ind
 /// Episodes file template (not in `info.json`; LeRobot hard-codes it).
 pub const DEFAULT_EPISODES_PATH: &str =
     "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
+/// LeRobot's `video_path` template.
+pub const DEFAULT_VIDEO_PATH: &str =
+    "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
 /// Column of the episodes table with our per-episode provenance (a JSON object).
 pub const METADATA_COLUMN: &str = "quovla/metadata";
 
@@ -56,6 +59,11 @@ pub fn format_path(template: &str, chunk_index: u64, file_index: u64) -> String 
         .replace("{file_index:03d}", &format!("{file_index:03}"))
         .replace("{chunk_index}", &chunk_index.to_string())
         .replace("{file_index}", &file_index.to_string())
+}
+
+/// A video file's path under `template` (`video_path` of info.json).
+pub fn video_file(template: &str, key: &str, chunk_index: u64, file_index: u64) -> String {
+    format_path(&template.replace("{video_key}", key), chunk_index, file_index)
 }
 
 /// Relative path of a data file.

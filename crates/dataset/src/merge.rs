@@ -97,6 +97,7 @@ fn append_shard(
             action: data.action().map(|v| v.values.clone()).unwrap_or_default(),
             extra: extra_vectors(&data),
             images: data.images.iter().map(|i| i.frames.clone()).collect(),
+            videos: Vec::new(),
             metadata: meta
                 .metadata
                 .clone()
@@ -171,6 +172,7 @@ fn spec_from_dataset(dataset: &Dataset) -> Result<DatasetSpec> {
                     width: width as u32,
                     channels: channels as u32,
                     image_format,
+                    video: None,
                 });
             }
             other => {

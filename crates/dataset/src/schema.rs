@@ -52,13 +52,30 @@ pub(crate) fn info_features(spec: &DatasetSpec) -> Features {
         ));
     }
     for c in &spec.cameras {
+        let mut extra = std::collections::BTreeMap::new();
+        if let Some(v) = &c.video {
+            // LeRobot's `info` block of a video feature (get_video_info), as it writes it.
+            extra.insert(
+                "info".to_string(),
+                serde_json::json!({
+                    "video.height": c.height,
+                    "video.width": c.width,
+                    "video.codec": v.codec.name(),
+                    "video.pix_fmt": "yuv420p",
+                    "video.is_depth_map": false,
+                    "video.fps": spec.fps,
+                    "video.channels": c.channels,
+                    "has_audio": false,
+                }),
+            );
+        }
         out.push((
             c.key.clone(),
             FeatureInfo {
-                dtype: "image".into(),
+                dtype: if c.video.is_some() { "video" } else { "image" }.into(),
                 shape: vec![c.height.into(), c.width.into(), c.channels.into()],
                 names: serde_json::json!(["height", "width", "channels"]),
-                extra: Default::default(),
+                extra,
             },
         ));
     }
@@ -117,7 +134,8 @@ pub(crate) fn data_schema(spec: &DatasetSpec) -> SchemaRef {
     for v in spec.vectors() {
         fields.push(Field::new(&v.key, vector_type(v.dim()), true));
     }
-    for c in &spec.cameras {
+    // Video cameras have no column: their frames are in the MP4 files.
+    for c in spec.cameras.iter().filter(|c| c.video.is_none()) {
         fields.push(Field::new(&c.key, image_type(), true));
     }
     fields.push(Field::new("timestamp", DataType::Float32, true));

@@ -50,7 +50,8 @@ impl VectorFeature {
 /// How camera frames are encoded inside the Parquet files.
 pub use quovla_image::ImageFormat;
 
-/// A camera stored as an `image` feature (`struct{bytes, path}` per frame).
+/// A camera: an `image` feature (`struct{bytes, path}` per frame in the data files) or, with
+/// [`video`](Self::video) set, a `video` feature (MP4 files under `videos/`).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct CameraFeature {
     /// Column name, `observation.images.<name>`.
@@ -61,8 +62,12 @@ pub struct CameraFeature {
     pub width: u32,
     /// Channels (3 for RGB; LeRobot's stats assume 3).
     pub channels: u32,
-    /// Encoding of the frames the caller hands in.
+    /// Encoding of the frames the caller hands in (image features).
     pub image_format: ImageFormat,
+    /// Stored as video, compressed with these settings: the caller hands in packed RGB8
+    /// frames (`height × width × 3` bytes each) or an already compressed
+    /// [`Episode::videos`] segment.
+    pub video: Option<quovla_video::EncodeSettings>,
 }
 
 impl CameraFeature {
@@ -74,7 +79,21 @@ impl CameraFeature {
             width,
             channels: 3,
             image_format,
+            video: None,
         }
+    }
+
+    /// An RGB camera `observation.images.<name>` stored as video.
+    pub fn video(name: &str, height: u32, width: u32, settings: quovla_video::EncodeSettings) -> Self {
+        CameraFeature {
+            video: Some(settings),
+            ..Self::rgb(name, height, width, ImageFormat::Png)
+        }
+    }
+
+    /// Bytes of one packed RGB8 frame.
+    pub fn rgb_frame_bytes(&self) -> usize {
+        self.height as usize * self.width as usize * 3
     }
 }
 
@@ -153,6 +172,12 @@ impl DatasetSpec {
             if c.height == 0 || c.width == 0 || c.channels == 0 {
                 return Err(Error::Spec(format!("camera {:?} has a zero size", c.key)));
             }
+            if c.video.is_some() && (c.height % 2 != 0 || c.width % 2 != 0 || c.channels != 3) {
+                return Err(Error::Spec(format!(
+                    "video camera {:?} is {}×{}×{}: 4:2:0 video needs an even width and height and 3 channels",
+                    c.key, c.width, c.height, c.channels
+                )));
+            }
         }
         Ok(())
     }
@@ -171,8 +196,12 @@ pub struct Episode {
     pub action: Vec<f32>,
     /// One `frames × dim` vector per `DatasetSpec::extra` feature, same order.
     pub extra: Vec<Vec<f32>>,
-    /// Per camera (spec order), per frame: the encoded PNG or JPEG bytes.
+    /// Per camera (spec order), per frame: the encoded PNG or JPEG bytes; for a video camera
+    /// packed RGB8 frames, or nothing when [`videos`](Self::videos) holds its segment.
     pub images: Vec<Vec<Bytes>>,
+    /// Per camera (spec order; may be shorter, or `None`): a video camera's frames already
+    /// compressed (merge copies them; [`crate::encode_videos`] fills them in parallel).
+    pub videos: Vec<Option<quovla_video::Segment>>,
     /// Provenance (source log, start/end ns, ...); written to the episodes table as one
     /// JSON column `quovla/metadata`.
     pub metadata: BTreeMap<String, serde_json::Value>,
@@ -200,6 +229,9 @@ pub struct WriteOptions {
     pub data_files_size_in_mb: f64,
     /// Files per `chunk-NNN` folder (LeRobot's `chunks_size`, default 1000).
     pub chunks_size: u32,
+    /// Roll to a new video file once the current one plus the next episode would reach this
+    /// size (MiB, LeRobot's `video_files_size_in_mb`, default 200).
+    pub video_files_size_in_mb: f64,
 }
 
 impl Default for WriteOptions {
@@ -208,6 +240,7 @@ impl Default for WriteOptions {
             overwrite: false,
             data_files_size_in_mb: crate::layout::DEFAULT_DATA_FILE_SIZE_IN_MB as f64,
             chunks_size: crate::layout::DEFAULT_CHUNK_SIZE,
+            video_files_size_in_mb: crate::layout::DEFAULT_VIDEO_FILE_SIZE_IN_MB as f64,
         }
     }
 }

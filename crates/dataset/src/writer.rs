@@ -55,6 +55,27 @@ struct DataFile {
     frames: u64,
 }
 
+/// The open MP4 file of one video camera and where the next one goes.
+struct VideoOut {
+    /// Index of the camera in the spec.
+    camera: usize,
+    writer: Option<quovla_video::Mp4Writer>,
+    /// (chunk, file) of the open file.
+    current: (u64, u64),
+    /// (chunk, file) of the next file.
+    next: (u64, u64),
+}
+
+/// Where one episode's frames of one video camera are (the episodes table's
+/// `videos/{key}/...` columns).
+#[derive(Debug, Clone, Copy)]
+struct VideoPlace {
+    chunk: u64,
+    file: u64,
+    from_timestamp: f64,
+    to_timestamp: f64,
+}
+
 /// Per-episode facts kept until `finish` writes the episodes table (a few hundred bytes
 /// per episode; the frames themselves are not kept).
 struct EpisodeRow {
@@ -63,6 +84,8 @@ struct EpisodeRow {
     chunk: u64,
     file: u64,
     from: u64,
+    /// Per video camera (spec order of the video cameras).
+    videos: Vec<VideoPlace>,
     /// Stats per feature, in `info.json` feature order.
     stats: Vec<FeatureStats>,
     metadata: String,
@@ -102,6 +125,7 @@ pub struct DatasetWriter {
     props: WriterProperties,
     current: Option<DataFile>,
     next_file: (u64, u64),
+    videos: Vec<VideoOut>,
     data_files: Vec<String>,
     tasks: Vec<String>,
     task_index: HashMap<String, i64>,
@@ -163,6 +187,9 @@ impl DatasetWriter {
         if options.chunks_size == 0 {
             return Err(Error::Spec("chunks_size must be positive".into()));
         }
+        if !(options.video_files_size_in_mb.is_finite() && options.video_files_size_in_mb > 0.0) {
+            return Err(Error::Spec("video_files_size_in_mb must be positive".into()));
+        }
         // Beside the target, so the final rename stays on one filesystem (atomic).
         let staged = StagedDir::create(target, options.overwrite)?;
         let tmp = staged.path().to_path_buf();
@@ -170,7 +197,7 @@ impl DatasetWriter {
         let global = features
             .iter()
             .map(|(_, f)| match f.dtype.as_str() {
-                "image" => Ok(GlobalStats::Image(ImageStats::default())),
+                "image" | "video" => Ok(GlobalStats::Image(ImageStats::default())),
                 "int64" => Ok(GlobalStats::Int(IntStats::default())),
                 _ => {
                     let dim = f.shape.first().copied().unwrap_or(1) as usize;
@@ -182,6 +209,18 @@ impl DatasetWriter {
             .collect::<Result<Vec<_>>>();
         // On an error `staged` is dropped, which removes the folder.
         let global = global?;
+        let videos = spec
+            .cameras
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| c.video.is_some())
+            .map(|(camera, _)| VideoOut {
+                camera,
+                writer: None,
+                current: (0, 0),
+                next: (0, 0),
+            })
+            .collect();
         Ok(DatasetWriter {
             target: target.to_path_buf(),
             tmp,
@@ -193,6 +232,7 @@ impl DatasetWriter {
             features,
             current: None,
             next_file: (0, 0),
+            videos,
             data_files: Vec::new(),
             tasks: Vec::new(),
             task_index: HashMap::new(),
@@ -232,8 +272,9 @@ impl DatasetWriter {
             Some(&t) => t,
             None => self.tasks.len() as i64,
         };
+        let videos = self.video_segments(ep_index, episode)?;
         let (stats, contributions): (Vec<FeatureStats>, Vec<Contribution>) = self
-            .episode_stats(ep_index, episode, from, task_index)?
+            .episode_stats(ep_index, episode, from, task_index, &videos)?
             .into_iter()
             .unzip();
         let batch = self.record_batch(ep_index, episode, from, task_index)?;
@@ -248,6 +289,7 @@ impl DatasetWriter {
             .map_err(|e| Error::parquet(&file.path, e))?;
         file.frames += n as u64;
         let (chunk, file_idx) = (file.chunk, file.file);
+        let video_places = self.append_videos(&videos)?;
         self.poisoned = false;
 
         if task_index == self.tasks.len() as i64 {
@@ -280,6 +322,7 @@ impl DatasetWriter {
             chunk,
             file: file_idx,
             from,
+            videos: video_places,
             stats,
             metadata: serde_json::to_string(&episode.metadata).unwrap_or_else(|_| "{}".into()),
         });
@@ -365,7 +408,38 @@ impl DatasetWriter {
                 self.spec.cameras.len()
             )));
         }
-        for (c, frames) in self.spec.cameras.iter().zip(&ep.images) {
+        for (i, (c, frames)) in self.spec.cameras.iter().zip(&ep.images).enumerate() {
+            if let Some(settings) = &c.video {
+                match ep.videos.get(i).and_then(Option::as_ref) {
+                    Some(seg) => {
+                        if seg.len() != n
+                            || seg.codec != settings.codec
+                            || (seg.width, seg.height) != (c.width, c.height)
+                        {
+                            return Err(bad(format!(
+                                "{}: a {} {}×{} segment of {} frames, expected {} {}×{} and {n} frames",
+                                c.key, seg.codec, seg.width, seg.height, seg.len(),
+                                settings.codec, c.width, c.height
+                            )));
+                        }
+                        continue;
+                    }
+                    None => {
+                        if let Some(f) = frames.iter().position(|f| f.len() != c.rgb_frame_bytes()) {
+                            return Err(bad(format!(
+                                "{} frame {f} has {} bytes, a {}×{} RGB8 frame has {}",
+                                c.key,
+                                frames[f].len(),
+                                c.width,
+                                c.height,
+                                c.rgb_frame_bytes()
+                            )));
+                        }
+                    }
+                }
+            } else if ep.videos.get(i).is_some_and(Option::is_some) {
+                return Err(bad(format!("{} is an image camera but has a video segment", c.key)));
+            }
             if frames.len() != n {
                 return Err(bad(format!(
                     "{} has {} frames, expected {n}",
@@ -385,6 +459,7 @@ impl DatasetWriter {
         ep: &'a Episode,
         from: u64,
         task_index: i64,
+        videos: &[(quovla_video::Segment, ImageStats)],
     ) -> Result<Vec<(FeatureStats, Contribution<'a>)>> {
         let n = ep.len() as u64;
         let bad = |message: String| Error::Episode { episode, message };
@@ -404,6 +479,16 @@ impl DatasetWriter {
                     Ok((s, Contribution::Int(start, len, mult)))
                 };
             let entry = match key {
+                _ if f.dtype == "video" => {
+                    let v = self
+                        .videos
+                        .iter()
+                        .position(|v| self.spec.cameras[v.camera].key == key)
+                        .ok_or_else(|| Error::Spec(format!("unknown video camera {key}")))?;
+                    let s = &videos[v].1;
+                    let f = s.finish().ok_or_else(|| bad(format!("{key}: no frames")))?;
+                    (f, Contribution::Image(s.clone()))
+                }
                 _ if f.dtype == "image" => {
                     let (i, cam) = self
                         .spec
@@ -453,6 +538,9 @@ impl DatasetWriter {
             columns.push(vector_array(v.dim(), values).map_err(|e| Error::arrow(&self.tmp, e))?);
         }
         for (c, frames) in self.spec.cameras.iter().zip(&ep.images) {
+            if c.video.is_some() {
+                continue;
+            }
             let ext = c.image_format.extension();
             // The file name LeRobot's embed_images leaves in `path`; readers use `bytes`.
             let paths: Vec<String> = (0..n).map(|i| format!("frame-{i:06}.{ext}")).collect();
@@ -473,6 +561,105 @@ impl DatasetWriter {
         )));
         columns.push(Arc::new(Int64Array::from(vec![task_index; n])));
         RecordBatch::try_new(self.schema.clone(), columns).map_err(|e| Error::arrow(&self.tmp, e))
+    }
+
+    /// Each video camera's segment for the episode (given, or compressed from its RGB8
+    /// frames) and its stats over the decoded frames LeRobot's sampling picks; the cameras in
+    /// parallel.
+    fn video_segments(
+        &self,
+        episode: u64,
+        ep: &Episode,
+    ) -> Result<Vec<(quovla_video::Segment, ImageStats)>> {
+        use rayon::prelude::*;
+        // The cameras only: the writer's open Parquet file cannot be shared between threads.
+        let cameras: Vec<(usize, &crate::spec::CameraFeature)> = self
+            .videos
+            .iter()
+            .map(|v| (v.camera, &self.spec.cameras[v.camera]))
+            .collect();
+        cameras
+            .par_iter()
+            .map(|&(camera, cam)| {
+                let err = |frame: usize, message: String| Error::Image {
+                    episode,
+                    camera: cam.key.clone(),
+                    frame,
+                    message,
+                };
+                let segment = match ep.videos.get(camera).and_then(Option::as_ref) {
+                    Some(seg) => seg.clone(),
+                    None => {
+                        let frames: Vec<&[u8]> =
+                            ep.images[camera].iter().map(|b| b.as_ref()).collect();
+                        let settings = cam.video.unwrap_or_default();
+                        quovla_video::encode_segment(&settings, cam.width, cam.height, &frames)
+                            .map_err(|e| err(0, e.to_string()))?
+                    }
+                };
+                let picks = stats::sample_indices(segment.len());
+                let decoded = segment.frames(&picks).map_err(|e| err(0, e.to_string()))?;
+                let mut s = ImageStats::default();
+                for rgb in &decoded {
+                    s.add_frame(rgb, cam.width as usize, cam.height as usize);
+                }
+                Ok((segment, s))
+            })
+            .collect()
+    }
+
+    /// Appends the episode's segments to their cameras' MP4 files (rolling over by
+    /// LeRobot's rule: a new file when the current one plus this episode reaches
+    /// `video_files_size_in_mb`); returns where each went.
+    fn append_videos(
+        &mut self,
+        segments: &[(quovla_video::Segment, ImageStats)],
+    ) -> Result<Vec<VideoPlace>> {
+        let limit = self.options.video_files_size_in_mb * 1024.0 * 1024.0;
+        let fps = self.spec.fps;
+        let mut places = Vec::with_capacity(segments.len());
+        for (v, (segment, _)) in self.videos.iter_mut().zip(segments) {
+            if let Some(w) = &v.writer {
+                if w.frames() > 0 && (w.bytes() + segment.bytes()) as f64 >= limit {
+                    if let Some(w) = v.writer.take() {
+                        w.finish()?;
+                    }
+                }
+            }
+            if v.writer.is_none() {
+                let key = &self.spec.cameras[v.camera].key;
+                let (chunk, file) = v.next;
+                let rel = layout::video_file(layout::DEFAULT_VIDEO_PATH, key, chunk, file);
+                let path = layout::join(&self.tmp, &rel);
+                if let Some(dir) = path.parent() {
+                    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+                }
+                v.writer = Some(quovla_video::Mp4Writer::create(
+                    &path,
+                    segment.codec,
+                    segment.width,
+                    segment.height,
+                    fps,
+                )?);
+                v.current = (chunk, file);
+                v.next = if file + 1 == u64::from(self.options.chunks_size) {
+                    (chunk + 1, 0)
+                } else {
+                    (chunk, file + 1)
+                };
+            }
+            let Some(w) = v.writer.as_mut() else {
+                return Err(Error::Spec("no open video file".into()));
+            };
+            let first = w.append(segment)?;
+            places.push(VideoPlace {
+                chunk: v.current.0,
+                file: v.current.1,
+                from_timestamp: first as f64 / f64::from(fps),
+                to_timestamp: (first + segment.len() as u64) as f64 / f64::from(fps),
+            });
+        }
+        Ok(places)
     }
 
     /// LeRobot's rule (`_save_episode_data`): start a new file when the current one plus
@@ -554,6 +741,11 @@ impl DatasetWriter {
             ));
         }
         self.close_current()?;
+        for v in &mut self.videos {
+            if let Some(w) = v.writer.take() {
+                w.finish()?;
+            }
+        }
         self.write_episodes_table()?;
         self.write_tasks_table()?;
         self.write_stats()?;
@@ -581,13 +773,13 @@ impl DatasetWriter {
             total_tasks: self.tasks.len() as u64,
             chunks_size: self.options.chunks_size.into(),
             data_files_size_in_mb: self.options.data_files_size_in_mb,
-            video_files_size_in_mb: layout::DEFAULT_VIDEO_FILE_SIZE_IN_MB.into(),
+            video_files_size_in_mb: self.options.video_files_size_in_mb,
             fps: self.spec.fps,
             splits: [("train".to_string(), format!("0:{n}"))]
                 .into_iter()
                 .collect(),
             data_path: layout::DEFAULT_DATA_PATH.into(),
-            video_path: None,
+            video_path: (!self.videos.is_empty()).then(|| layout::DEFAULT_VIDEO_PATH.into()),
             features: self.features.clone(),
             extra: Default::default(),
         };
@@ -658,7 +850,7 @@ impl DatasetWriter {
         let mut action = None;
         for ((key, f), s) in self.features.iter().zip(self.dataset_stats()?) {
             if let Some(s) = s {
-                m.insert(key.to_string(), s.to_json(f.dtype == "image"));
+                m.insert(key.to_string(), s.to_json(f.dtype == "image" || f.dtype == "video"));
                 match key {
                     crate::spec::STATE_KEY => state = Some(s),
                     crate::spec::ACTION_KEY => action = Some(s),
@@ -726,8 +918,28 @@ impl DatasetWriter {
         push("data/file_index", ints(&|e| e.file as i64));
         push("dataset_from_index", ints(&|e| e.from as i64));
         push("dataset_to_index", ints(&|e| (e.from + e.length) as i64));
+        for (vi, v) in self.videos.iter().enumerate() {
+            let key = &self.spec.cameras[v.camera].key;
+            push(
+                &format!("videos/{key}/chunk_index"),
+                ints(&|e| e.videos[vi].chunk as i64),
+            );
+            push(
+                &format!("videos/{key}/file_index"),
+                ints(&|e| e.videos[vi].file as i64),
+            );
+            for (name, at) in [
+                ("from_timestamp", (|p| p.from_timestamp) as fn(&VideoPlace) -> f64),
+                ("to_timestamp", |p| p.to_timestamp),
+            ] {
+                push(
+                    &format!("videos/{key}/{name}"),
+                    Arc::new(Float64Array::from_iter_values(eps.iter().map(|e| at(&e.videos[vi])))),
+                );
+            }
+        }
         for (fi, (key, f)) in self.features.iter().enumerate() {
-            let image = f.dtype == "image";
+            let image = f.dtype == "image" || f.dtype == "video";
             let int = f.dtype == "int64";
             let names = ["min", "max", "mean", "std", "count"]
                 .into_iter()

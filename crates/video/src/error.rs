@@ -6,12 +6,12 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum VideoError {
     /// A file-system operation failed on `path`.
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {cause}", path.display())]
     Io {
         /// The file.
         path: PathBuf,
-        /// The I/O error.
-        source: std::io::Error,
+        /// The I/O error (printed, not a `source`: one line says it all).
+        cause: std::io::Error,
     },
     /// The file is not an MP4 this reader can use: damaged, truncated, or a layout it does
     /// not support (named in `message`).
@@ -63,7 +63,7 @@ impl VideoError {
     pub(crate) fn io(path: &std::path::Path, source: std::io::Error) -> Self {
         VideoError::Io {
             path: path.to_path_buf(),
-            source,
+            cause: source,
         }
     }
 
