@@ -262,6 +262,22 @@ pub fn floats(name: &str, a: &dyn Array) -> ColumnResult<Vec<f32>> {
     }
 }
 
+/// A float column (float64 or float32) as f64 (no nulls): the video timestamps of the
+/// episodes table.
+pub fn f64s(name: &str, a: &dyn Array) -> ColumnResult<Vec<f64>> {
+    refuse_nulls(name, a)?;
+    match a.data_type() {
+        DataType::Float64 => Ok(a.as_primitive::<Float64Type>().values().to_vec()),
+        DataType::Float32 => Ok(a
+            .as_primitive::<Float32Type>()
+            .values()
+            .iter()
+            .map(|&v| f64::from(v))
+            .collect()),
+        t => Err(ColumnError::wrong_type(name, t, "float64 or float32")),
+    }
+}
+
 /// The child values of rows `offset .. offset + len` of a fixed-size list of `size`,
 /// checked against the child's length.
 fn fixed_list_values(name: &str, a: &dyn Array, size: usize) -> ColumnResult<ArrayRef> {

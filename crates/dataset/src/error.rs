@@ -75,6 +75,17 @@ pub enum Error {
     /// A video file could not be written, read or decoded (the error names the file).
     #[error(transparent)]
     Video(#[from] quovla_video::VideoError),
+    /// An episode's frames of a video feature could not be read (the cause names the file
+    /// and, for a frame not found, the timestamp).
+    #[error("episode {episode}, {key}: {cause}")]
+    VideoEpisode {
+        /// The episode.
+        episode: u64,
+        /// The video feature.
+        key: String,
+        /// What went wrong (printed, not a source).
+        cause: quovla_video::VideoError,
+    },
 }
 
 /// Result with this crate's [`Error`].

@@ -63,7 +63,11 @@ pub fn format_path(template: &str, chunk_index: u64, file_index: u64) -> String 
 
 /// A video file's path under `template` (`video_path` of info.json).
 pub fn video_file(template: &str, key: &str, chunk_index: u64, file_index: u64) -> String {
-    format_path(&template.replace("{video_key}", key), chunk_index, file_index)
+    format_path(
+        &template.replace("{video_key}", key),
+        chunk_index,
+        file_index,
+    )
 }
 
 /// Relative path of a data file.

@@ -82,22 +82,60 @@ fn append_shard(
     let shard_reports = SyncReportFile::read(path)?;
     let metas = shard.episodes().to_vec();
     let mut frames = 0u64;
+    let video_keys: Vec<String> = shard
+        .info()
+        .features
+        .iter()
+        .filter(|(_, f)| f.dtype == "video")
+        .map(|(k, _)| k.to_string())
+        .collect();
+    let template = shard
+        .info()
+        .video_path
+        .clone()
+        .unwrap_or_else(|| layout::DEFAULT_VIDEO_PATH.into());
+    let mut open: Option<quovla_video::VideoFile> = None;
     for (local, data) in shard
-        .read_episodes(ReadOptions { images: true })
+        .read_episodes(ReadOptions {
+            images: true,
+            videos: false,
+        })
         .enumerate()
     {
         let data = data?;
         let meta = metas
             .get(local)
             .ok_or_else(|| Error::format(path, "more data episodes than episode rows"))?;
+        // The compressed samples are copied, not decoded and encoded again: a merge gives
+        // the bytes one conversion gives.
+        let mut videos = Vec::new();
+        for cam in &writer_cameras(writer) {
+            if !video_keys.contains(cam) {
+                videos.push(None);
+                continue;
+            }
+            let loc = meta.videos.iter().find(|v| &v.key == cam).ok_or_else(|| {
+                Error::format(path, format!("episode {local}: no videos/{cam}/ columns"))
+            })?;
+            let file = layout::join(
+                path,
+                &layout::video_file(&template, cam, loc.chunk_index, loc.file_index),
+            );
+            if open.as_ref().is_none_or(|f| f.path() != file) {
+                open = Some(quovla_video::VideoFile::open(&file)?);
+            }
+            if let Some(f) = open.as_mut() {
+                videos.push(Some(f.segment(loc.from_timestamp, loc.to_timestamp)?));
+            }
+        }
         let episode = Episode {
             task: meta.tasks.first().cloned().unwrap_or_default(),
             timestamps: data.timestamps.clone(),
             state: data.state().map(|v| v.values.clone()).unwrap_or_default(),
             action: data.action().map(|v| v.values.clone()).unwrap_or_default(),
             extra: extra_vectors(&data),
-            images: data.images.iter().map(|i| i.frames.clone()).collect(),
-            videos: Vec::new(),
+            images: images_in_spec_order(writer, &data),
+            videos,
             metadata: meta
                 .metadata
                 .clone()
@@ -130,7 +168,10 @@ fn spec_from_dataset(dataset: &Dataset) -> Result<DatasetSpec> {
         cameras: Vec::new(),
     };
     let first = dataset
-        .read_episodes(ReadOptions { images: true })
+        .read_episodes(ReadOptions {
+            images: true,
+            ..Default::default()
+        })
         .next()
         .transpose()?;
     for (key, feature) in info.features.iter() {
@@ -150,6 +191,32 @@ fn spec_from_dataset(dataset: &Dataset) -> Result<DatasetSpec> {
                     ACTION_KEY => spec.action = Some(vector),
                     _ => spec.extra.push(vector),
                 }
+            }
+            "video" => {
+                let [height, width, _] = feature.shape[..] else {
+                    return Err(Error::format(
+                        dataset.root(),
+                        format!("camera {key} has shape {:?}", feature.shape),
+                    ));
+                };
+                let codec = feature
+                    .extra
+                    .get("info")
+                    .and_then(|i| i.get("video.codec"))
+                    .and_then(|c| c.as_str())
+                    .and_then(quovla_video::VideoCodec::from_name)
+                    .ok_or_else(|| {
+                        Error::format(dataset.root(), format!("video {key}: no known video.codec"))
+                    })?;
+                spec.cameras.push(CameraFeature::video(
+                    key.strip_prefix(crate::IMAGE_KEY_PREFIX).unwrap_or(key),
+                    height as u32,
+                    width as u32,
+                    quovla_video::EncodeSettings {
+                        codec,
+                        ..Default::default()
+                    },
+                ));
             }
             "image" => {
                 let [height, width, channels] = feature.shape[..] else {
@@ -184,6 +251,31 @@ fn spec_from_dataset(dataset: &Dataset) -> Result<DatasetSpec> {
         }
     }
     Ok(spec)
+}
+
+/// The keys of the writer's cameras, in spec order.
+fn writer_cameras(writer: &DatasetWriter) -> Vec<String> {
+    writer
+        .spec()
+        .cameras
+        .iter()
+        .map(|c| c.key.clone())
+        .collect()
+}
+
+/// Each camera's frames in the writer's spec order (a video camera's are empty: its segment
+/// is copied).
+fn images_in_spec_order(writer: &DatasetWriter, data: &EpisodeData) -> Vec<Vec<bytes::Bytes>> {
+    writer
+        .spec()
+        .cameras
+        .iter()
+        .map(|c| {
+            data.images(&c.key)
+                .map(|i| i.frames.clone())
+                .unwrap_or_default()
+        })
+        .collect()
 }
 
 /// The vectors other than state and action, in the writer's `extra` order.

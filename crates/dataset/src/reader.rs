@@ -41,6 +41,23 @@ pub struct EpisodeMeta {
     pub dataset_to_index: u64,
     /// Our provenance column (`quovla/metadata`), when present.
     pub metadata: Option<serde_json::Map<String, serde_json::Value>>,
+    /// Where each video feature's frames are (info.json order).
+    pub videos: Vec<VideoLocation>,
+}
+
+/// One episode's frames of one video feature: the episodes table's `videos/{key}/...`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VideoLocation {
+    /// The feature key.
+    pub key: String,
+    /// `videos/{key}/chunk_index`.
+    pub chunk_index: u64,
+    /// `videos/{key}/file_index`.
+    pub file_index: u64,
+    /// `videos/{key}/from_timestamp`: where the episode starts in the file, seconds.
+    pub from_timestamp: f64,
+    /// `videos/{key}/to_timestamp`.
+    pub to_timestamp: f64,
 }
 
 /// A float vector column of one episode.
@@ -61,13 +78,27 @@ impl VectorData {
     }
 }
 
-/// A camera column of one episode: the encoded frames.
+/// A camera of one episode: its frames.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ImageData {
     /// Feature key.
     pub key: String,
-    /// Encoded bytes (PNG, JPEG, ...) per frame.
+    /// Per frame: encoded bytes (PNG, JPEG, ...) of an image feature, or packed RGB8 of a
+    /// video feature's decoded frame (then [`rgb_size`](Self::rgb_size) is set).
     pub frames: Vec<Bytes>,
+    /// `(width, height)` when `frames` are decoded video frames (packed RGB8).
+    pub rgb_size: Option<(u32, u32)>,
+}
+
+impl ImageData {
+    /// Frame `i` as packed RGB8 with its width and height (image features are decoded).
+    pub fn rgb(&self, i: usize) -> std::result::Result<(Vec<u8>, usize, usize), String> {
+        let f = self.frames.get(i).ok_or_else(|| format!("no frame {i}"))?;
+        match self.rgb_size {
+            Some((w, h)) => Ok((f.to_vec(), w as usize, h as usize)),
+            None => crate::stats::decode_rgb(f),
+        }
+    }
 }
 
 /// All frames of one episode, column by column.
@@ -126,11 +157,17 @@ impl EpisodeData {
 pub struct ReadOptions {
     /// Read image columns (the bulk of the bytes); stats and chunking need only vectors.
     pub images: bool,
+    /// With `images`, also decode the video features' frames (merge copies the compressed
+    /// samples instead).
+    pub videos: bool,
 }
 
 impl Default for ReadOptions {
     fn default() -> Self {
-        ReadOptions { images: true }
+        ReadOptions {
+            images: true,
+            videos: true,
+        }
     }
 }
 
@@ -150,7 +187,13 @@ impl Dataset {
     pub fn open(root: &Path) -> Result<Dataset> {
         let info = Info::read(root)?;
         let tasks = read_tasks(&layout::join(root, layout::TASKS_PATH))?;
-        let episodes = read_episodes(root)?;
+        let video_keys: Vec<String> = info
+            .features
+            .iter()
+            .filter(|(_, f)| f.dtype == "video")
+            .map(|(k, _)| k.to_string())
+            .collect();
+        let episodes = read_episodes(root, &video_keys)?;
         let stats_path = layout::join(root, layout::STATS_PATH);
         let stats = match std::fs::read(&stats_path) {
             Ok(b) => Some(serde_json::from_slice(&b).map_err(|source| Error::Json {
@@ -216,6 +259,7 @@ impl Dataset {
         EpisodeReader {
             files: self.data_files().into(),
             plan: ColumnPlan::new(&self.info, options),
+            videos: VideoSource::new(self, options),
             episodes: self.episodes.clone(),
             current: None,
             pending: None,
@@ -247,6 +291,7 @@ impl Dataset {
         let mut reader = EpisodeReader {
             files: VecDeque::from([path.clone()]),
             plan: ColumnPlan::new(&self.info, options),
+            videos: VideoSource::new(self, options),
             episodes: vec![meta.clone()],
             current: None,
             pending: None,
@@ -414,7 +459,7 @@ fn read_tasks(path: &Path) -> Result<Vec<String>> {
         .collect()
 }
 
-fn read_episodes(root: &Path) -> Result<Vec<EpisodeMeta>> {
+fn read_episodes(root: &Path, video_keys: &[String]) -> Result<Vec<EpisodeMeta>> {
     let dir = layout::join(root, layout::EPISODES_DIR);
     let mut files = Vec::new();
     let chunks = std::fs::read_dir(&dir).map_err(|e| Error::io(&dir, e))?;
@@ -456,6 +501,22 @@ fn read_episodes(root: &Path) -> Result<Vec<EpisodeMeta>> {
                 Some(c) => string_lists(path, "tasks", c.as_ref())?,
                 None => vec![Vec::new(); b.num_rows()],
             };
+            let mut videos = Vec::with_capacity(video_keys.len());
+            for key in video_keys {
+                let col = |name: &str| format!("videos/{key}/{name}");
+                let times = |name: &str| -> Result<Vec<f64>> {
+                    let name = col(name);
+                    columns::f64s(&name, column(path, &b, &name)?.as_ref())
+                        .map_err(|e| e.in_file(path))
+                };
+                videos.push((
+                    key.clone(),
+                    int(&col("chunk_index"))?,
+                    int(&col("file_index"))?,
+                    times("from_timestamp")?,
+                    times("to_timestamp")?,
+                ));
+            }
             let metadata: Vec<Option<serde_json::Map<String, serde_json::Value>>> =
                 match b.column_by_name(METADATA_COLUMN) {
                     Some(c) if c.null_count() == 0 => strings(path, METADATA_COLUMN, c.as_ref())?
@@ -483,6 +544,16 @@ fn read_episodes(root: &Path) -> Result<Vec<EpisodeMeta>> {
                     dataset_from_index: from[i],
                     dataset_to_index: to[i],
                     metadata: metadata[i].clone(),
+                    videos: videos
+                        .iter()
+                        .map(|(key, chunk, file, from, to)| VideoLocation {
+                            key: key.clone(),
+                            chunk_index: chunk[i],
+                            file_index: file[i],
+                            from_timestamp: from[i],
+                            to_timestamp: to[i],
+                        })
+                        .collect(),
                 });
             }
         }
@@ -533,10 +604,102 @@ impl ColumnPlan {
     }
 }
 
+/// The video features of a dataset and the files last opened for them.
+struct VideoSource {
+    root: PathBuf,
+    template: String,
+    /// Feature keys with their `(width, height)` from info.json.
+    features: Vec<(String, u32, u32)>,
+    /// Per feature, the file last opened (episodes of one file come in a row).
+    open: Vec<Option<quovla_video::VideoFile>>,
+}
+
+impl VideoSource {
+    fn new(ds: &Dataset, options: ReadOptions) -> Option<VideoSource> {
+        let features: Vec<(String, u32, u32)> = ds
+            .info
+            .features
+            .iter()
+            .filter(|(_, f)| f.dtype == "video")
+            .map(|(k, f)| {
+                let dim = |i: usize| f.shape.get(i).copied().unwrap_or(0) as u32;
+                (k.to_string(), dim(1), dim(0))
+            })
+            .collect();
+        if !(options.images && options.videos) || features.is_empty() {
+            return None;
+        }
+        Some(VideoSource {
+            root: ds.root.clone(),
+            template: ds
+                .info
+                .video_path
+                .clone()
+                .unwrap_or_else(|| layout::DEFAULT_VIDEO_PATH.into()),
+            open: features.iter().map(|_| None).collect(),
+            features,
+        })
+    }
+
+    /// Decodes every video feature's frame at each row's timestamp (`from_timestamp +
+    /// timestamp`, matched within LeRobot's tolerance) into `ep.images`.
+    fn decode(&mut self, meta: &EpisodeMeta, ep: &mut EpisodeData) -> Result<()> {
+        for (slot, (key, width, height)) in self.features.iter().enumerate() {
+            let loc = meta.videos.iter().find(|v| &v.key == key).ok_or_else(|| {
+                Error::format(
+                    layout::join(&self.root, layout::EPISODES_DIR),
+                    format!("episode {}: no videos/{key}/ columns", meta.episode_index),
+                )
+            })?;
+            let path = layout::join(
+                &self.root,
+                &layout::video_file(&self.template, key, loc.chunk_index, loc.file_index),
+            );
+            let in_episode = |cause| Error::VideoEpisode {
+                episode: meta.episode_index,
+                key: key.clone(),
+                cause,
+            };
+            if self.open[slot].as_ref().is_none_or(|f| f.path() != path) {
+                self.open[slot] = Some(quovla_video::VideoFile::open(&path).map_err(in_episode)?);
+            }
+            let Some(file) = self.open[slot].as_mut() else {
+                continue;
+            };
+            if (file.track().width, file.track().height) != (*width, *height) {
+                return Err(Error::format(
+                    &path,
+                    format!(
+                        "{key}: {}×{} video, info.json says {width}×{height}",
+                        file.track().width,
+                        file.track().height
+                    ),
+                ));
+            }
+            let times: Vec<f64> = ep
+                .timestamps
+                .iter()
+                .map(|&t| loc.from_timestamp + f64::from(t))
+                .collect();
+            let frames = file
+                .frames_at(&times, quovla_video::DEFAULT_TOLERANCE_S)
+                .map_err(in_episode)?;
+            ep.images.push(ImageData {
+                key: key.clone(),
+                frames: frames.into_iter().map(Bytes::from).collect(),
+                rgb_size: Some((*width, *height)),
+            });
+        }
+        Ok(())
+    }
+}
+
 /// Iterator over the episodes of a dataset; see [`Dataset::read_episodes`].
 pub struct EpisodeReader {
     files: VecDeque<PathBuf>,
     plan: ColumnPlan,
+    /// Decodes the video features (none when images are not read).
+    videos: Option<VideoSource>,
     episodes: Vec<EpisodeMeta>,
     current: Option<(PathBuf, ParquetRecordBatchReader)>,
     pending: Option<EpisodeData>,
@@ -562,6 +725,7 @@ impl EpisodeReader {
                 vectors,
                 images: vec![],
             },
+            videos: None,
             episodes: vec![],
             current: None,
             pending: None,
@@ -601,12 +765,15 @@ impl EpisodeReader {
         }
     }
 
-    fn finish_episode(&mut self, path: &Path, ep: EpisodeData) -> Result<()> {
+    fn finish_episode(&mut self, path: &Path, mut ep: EpisodeData) -> Result<()> {
         if let Some(meta) = self
             .episodes
             .iter()
             .find(|m| m.episode_index == ep.episode_index)
         {
+            if let Some(videos) = self.videos.as_mut() {
+                videos.decode(meta, &mut ep)?;
+            }
             if meta.length != ep.len() as u64 {
                 return Err(Error::format(
                     path,
@@ -674,6 +841,7 @@ impl EpisodeReader {
                     .map(|(k, _)| ImageData {
                         key: k.clone(),
                         frames: vec![],
+                        rgb_size: None,
                     })
                     .collect(),
                 ..Default::default()

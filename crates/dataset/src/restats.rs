@@ -45,7 +45,7 @@ impl StatsKind {
             {
                 Some(StatsKind::Int)
             }
-            "image" => Some(StatsKind::Image),
+            "image" | "video" => Some(StatsKind::Image),
             _ => None,
         }
     }
@@ -433,7 +433,10 @@ pub fn compute_stats_of(
     let mut acc = StatsAccumulator::new(features)?;
     let images = features.iter().any(|(_, k, _)| *k == StatsKind::Image);
     let ep_stats_path = layout::join(ds.root(), layout::DATA_DIR);
-    for ep in ds.read_episodes(ReadOptions { images }) {
+    for ep in ds.read_episodes(ReadOptions {
+        images,
+        ..Default::default()
+    }) {
         let ep = ep?;
         let n = ep.len();
         for (i, (key, kind, _)) in features.iter().enumerate() {
@@ -480,13 +483,19 @@ pub fn compute_stats_of(
                 StatsKind::Image => {
                     let Some(cam) = ep.images(key) else { continue };
                     for f in stats::sample_indices(cam.frames.len()) {
-                        acc.add_image(i, &cam.frames[f])
-                            .map_err(|message| Error::Image {
-                                episode: ep.episode_index,
-                                camera: key.clone(),
-                                frame: f,
-                                message,
-                            })?;
+                        let added = match cam.rgb_size {
+                            Some((w, h)) => {
+                                acc.add_image_rgb(i, &cam.frames[f], w as usize, h as usize);
+                                Ok(())
+                            }
+                            None => acc.add_image(i, &cam.frames[f]),
+                        };
+                        added.map_err(|message| Error::Image {
+                            episode: ep.episode_index,
+                            camera: key.clone(),
+                            frame: f,
+                            message,
+                        })?;
                     }
                 }
             }
@@ -494,7 +503,10 @@ pub fn compute_stats_of(
     }
     acc.start_pass2();
     if features.iter().any(|(_, k, _)| *k == StatsKind::Float) {
-        for ep in ds.read_episodes(ReadOptions { images: false }) {
+        for ep in ds.read_episodes(ReadOptions {
+            images: false,
+            ..Default::default()
+        }) {
             let ep = ep?;
             for (i, (key, _, _)) in features.iter().enumerate() {
                 if !acc.wants_pass2(i) {

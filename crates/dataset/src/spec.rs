@@ -84,7 +84,12 @@ impl CameraFeature {
     }
 
     /// An RGB camera `observation.images.<name>` stored as video.
-    pub fn video(name: &str, height: u32, width: u32, settings: quovla_video::EncodeSettings) -> Self {
+    pub fn video(
+        name: &str,
+        height: u32,
+        width: u32,
+        settings: quovla_video::EncodeSettings,
+    ) -> Self {
         CameraFeature {
             video: Some(settings),
             ..Self::rgb(name, height, width, ImageFormat::Png)

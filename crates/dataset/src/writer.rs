@@ -188,7 +188,9 @@ impl DatasetWriter {
             return Err(Error::Spec("chunks_size must be positive".into()));
         }
         if !(options.video_files_size_in_mb.is_finite() && options.video_files_size_in_mb > 0.0) {
-            return Err(Error::Spec("video_files_size_in_mb must be positive".into()));
+            return Err(Error::Spec(
+                "video_files_size_in_mb must be positive".into(),
+            ));
         }
         // Beside the target, so the final rename stays on one filesystem (atomic).
         let staged = StagedDir::create(target, options.overwrite)?;
@@ -242,6 +244,11 @@ impl DatasetWriter {
             poisoned: false,
             finished: false,
         })
+    }
+
+    /// The spec the dataset is written with.
+    pub fn spec(&self) -> &DatasetSpec {
+        &self.spec
     }
 
     /// The temporary folder the dataset is built in.
@@ -425,7 +432,8 @@ impl DatasetWriter {
                         continue;
                     }
                     None => {
-                        if let Some(f) = frames.iter().position(|f| f.len() != c.rgb_frame_bytes()) {
+                        if let Some(f) = frames.iter().position(|f| f.len() != c.rgb_frame_bytes())
+                        {
                             return Err(bad(format!(
                                 "{} frame {f} has {} bytes, a {}×{} RGB8 frame has {}",
                                 c.key,
@@ -438,7 +446,10 @@ impl DatasetWriter {
                     }
                 }
             } else if ep.videos.get(i).is_some_and(Option::is_some) {
-                return Err(bad(format!("{} is an image camera but has a video segment", c.key)));
+                return Err(bad(format!(
+                    "{} is an image camera but has a video segment",
+                    c.key
+                )));
             }
             if frames.len() != n {
                 return Err(bad(format!(
@@ -850,7 +861,10 @@ impl DatasetWriter {
         let mut action = None;
         for ((key, f), s) in self.features.iter().zip(self.dataset_stats()?) {
             if let Some(s) = s {
-                m.insert(key.to_string(), s.to_json(f.dtype == "image" || f.dtype == "video"));
+                m.insert(
+                    key.to_string(),
+                    s.to_json(f.dtype == "image" || f.dtype == "video"),
+                );
                 match key {
                     crate::spec::STATE_KEY => state = Some(s),
                     crate::spec::ACTION_KEY => action = Some(s),
@@ -929,12 +943,17 @@ impl DatasetWriter {
                 ints(&|e| e.videos[vi].file as i64),
             );
             for (name, at) in [
-                ("from_timestamp", (|p| p.from_timestamp) as fn(&VideoPlace) -> f64),
+                (
+                    "from_timestamp",
+                    (|p| p.from_timestamp) as fn(&VideoPlace) -> f64,
+                ),
                 ("to_timestamp", |p| p.to_timestamp),
             ] {
                 push(
                     &format!("videos/{key}/{name}"),
-                    Arc::new(Float64Array::from_iter_values(eps.iter().map(|e| at(&e.videos[vi])))),
+                    Arc::new(Float64Array::from_iter_values(
+                        eps.iter().map(|e| at(&e.videos[vi])),
+                    )),
                 );
             }
         }

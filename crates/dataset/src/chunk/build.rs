@@ -166,7 +166,8 @@ impl Plan {
             ds.info()
                 .features
                 .iter()
-                .filter(|(_, f)| f.dtype == "image")
+                // Video features are decoded and stored as PNG, like image features.
+                .filter(|(_, f)| f.dtype == "image" || f.dtype == "video")
                 .map(|(k, f)| (k.to_string(), f.clone()))
                 .collect()
         } else {
@@ -249,6 +250,7 @@ fn write_rows(
     let mut rows = 0u64;
     for ep in ds.read_episodes(ReadOptions {
         images: !plan.camera_keys.is_empty(),
+        ..Default::default()
     }) {
         let ep = ep?;
         let n = ep.len();

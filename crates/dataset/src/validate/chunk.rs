@@ -31,9 +31,12 @@ impl SourceCursor<'_> {
     fn get(&mut self, e: u64) -> Option<crate::Result<EpisodeData>> {
         self.restarted = false;
         loop {
-            let iter = self
-                .iter
-                .get_or_insert_with(|| self.ds.read_episodes(ReadOptions { images: false }));
+            let iter = self.iter.get_or_insert_with(|| {
+                self.ds.read_episodes(ReadOptions {
+                    images: false,
+                    ..Default::default()
+                })
+            });
             match iter.next() {
                 Some(Ok(ep)) if ep.episode_index == e => return Some(Ok(ep)),
                 Some(Ok(_)) => continue,

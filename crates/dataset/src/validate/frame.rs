@@ -12,6 +12,7 @@ use super::frame_episodes::check_episode_table;
 use super::frame_rows::scan_frame_rows;
 use super::frame_stats::{compare_stats, stats_pass2};
 use super::info_json::{check_features, check_info_json};
+use super::videos::check_videos;
 use super::{At, Check, Findings, ValidateOptions};
 
 /// One episode of the episodes table as the row scan sees it.
@@ -101,6 +102,7 @@ pub(super) fn validate_frame(root: &Path, options: &ValidateOptions, f: &mut Fin
     };
     let plan = frame_plan(&info, acc.as_ref());
     scan_frame_rows(&ds, &plan, &mut spans, acc.as_mut(), options, f);
+    check_videos(&ds, &info, acc.as_mut(), options, f);
     if let Some(mut acc) = acc {
         acc.start_pass2();
         stats_pass2(&ds, &plan, &mut acc);

@@ -174,11 +174,32 @@ pub(super) fn check_features(info: &Info, f: &mut Findings) {
                     ),
                 );
             }
-            "video" => f.info(
-                Check::Images,
-                At::feature(key),
-                "video feature: its frames are not checked (videos are not decoded)".into(),
-            ),
+            "video" => {
+                let codec = feat
+                    .extra
+                    .get("info")
+                    .and_then(|i| i.get("video.codec"))
+                    .and_then(|c| c.as_str());
+                if feat.shape.len() != 3 {
+                    f.error(
+                        Check::Info,
+                        At::feature(key),
+                        format!(
+                            "video shape {:?} is not [height, width, channels]",
+                            feat.shape
+                        ),
+                    );
+                }
+                match codec {
+                    Some(c) if quovla_video::VideoCodec::from_name(c).is_some() => {}
+                    Some(c) => f.warn(
+                        Check::Info,
+                        At::feature(key),
+                        format!("video codec {c:?}: quovla decodes av1 and h264"),
+                    ),
+                    None => {}
+                }
+            }
             _ => {}
         }
     }

@@ -34,6 +34,7 @@ mod frame_stats;
 mod images;
 mod info_json;
 mod row_checks;
+mod videos;
 
 pub use checks::Check;
 pub use findings::{Finding, Severity};

@@ -174,7 +174,13 @@ fn read_back_equals_written() {
     }
     // Random access and the image-free read.
     let one = ds
-        .read_episode(1, ReadOptions { images: false })
+        .read_episode(
+            1,
+            ReadOptions {
+                images: false,
+                ..Default::default()
+            },
+        )
         .expect("episode 1");
     assert!(one.images.is_empty());
     assert_eq!(
