@@ -29,6 +29,33 @@ pub fn spec_from_config(config: &ConvertConfig) -> Result<DatasetSpec, ConvertEr
             "float32" => spec
                 .extra
                 .push(VectorFeature::new(f.key.clone(), f.names.clone())),
+            "video" => {
+                let ([height, width, _], Some(v)) = (&f.shape[..], f.video) else {
+                    return Err(ConvertError::Features(format!(
+                        "video camera {}: needs `resize` (one frame size per file)",
+                        f.key
+                    )));
+                };
+                let codec = match v.codec {
+                    quovla_episodes::VideoCodecSpec::Av1 => quovla_video::VideoCodec::Av1,
+                    quovla_episodes::VideoCodecSpec::H264 => quovla_video::VideoCodec::H264,
+                };
+                let name = f
+                    .key
+                    .strip_prefix(quovla_dataset::IMAGE_KEY_PREFIX)
+                    .unwrap_or(&f.key);
+                spec.cameras.push(CameraFeature::video(
+                    name,
+                    *height as u32,
+                    *width as u32,
+                    quovla_video::EncodeSettings {
+                        codec,
+                        crf: v.crf,
+                        gop: v.gop,
+                        ..Default::default()
+                    },
+                ));
+            }
             "image" => {
                 let [height, width, channels] = f.shape[..] else {
                     return Err(ConvertError::Features(format!(
@@ -42,6 +69,7 @@ pub fn spec_from_config(config: &ConvertConfig) -> Result<DatasetSpec, ConvertEr
                     width: width as u32,
                     channels: channels as u32,
                     image_format: f.image_format.unwrap_or(ImageFormat::Png),
+                    video: None,
                 });
             }
             other => {
@@ -91,6 +119,7 @@ pub fn dataset_episode(episode: quovla_episodes::Episode) -> quovla_dataset::Epi
             .into_iter()
             .map(|frames| frames.into_iter().map(bytes::Bytes::from).collect())
             .collect(),
+        videos: Vec::new(),
         metadata,
     }
 }

@@ -40,9 +40,10 @@ mod time;
 pub use quovla_config::toml_location;
 
 pub use config::{
-    ActionSpec, CameraPlan, CameraSpec, ChunkSpec, ConfigSpec, ConvertConfig, Derive, EpisodesSpec,
-    FeatureSpec, Features, ImageFormat, ImagesSpec, MarkerWhen, OnErrorSpec, PartSpec,
-    PngCompression, Policy, SizeSpec, StateSpec, SyncSpec, TaskFileSpec, TaskSpec, TimeSource,
+    ActionSpec, CameraFormat, CameraPlan, CameraSpec, ChunkSpec, ConfigSpec, ConvertConfig, Derive,
+    EpisodesSpec, FeatureSpec, Features, ImageFormat, ImagesSpec, MarkerWhen, OnErrorSpec,
+    PartSpec, PngCompression, Policy, SizeSpec, StateSpec, SyncSpec, TaskFileSpec, TaskSpec,
+    TimeSource, VideoCodecSpec, VideoOptions,
 };
 pub use episode::{DropRecord, Episode, EpisodeOutcome, LogExtraction, StreamReport, SyncReport};
 pub use error::{ConfigError, EpisodeError};

@@ -144,14 +144,17 @@ pub enum OutputFormat {
     Png(PngCompression),
     /// JPEG with this quality (1–100).
     Jpeg(u8),
+    /// Packed RGB8, no container: frames a video encoder compresses downstream.
+    Raw,
 }
 
 impl OutputFormat {
-    /// The format without its parameter.
-    pub fn format(self) -> ImageFormat {
+    /// The image format without its parameter (`None` for raw frames).
+    pub fn format(self) -> Option<ImageFormat> {
         match self {
-            OutputFormat::Png(_) => ImageFormat::Png,
-            OutputFormat::Jpeg(_) => ImageFormat::Jpeg,
+            OutputFormat::Png(_) => Some(ImageFormat::Png),
+            OutputFormat::Jpeg(_) => Some(ImageFormat::Jpeg),
+            OutputFormat::Raw => None,
         }
     }
 }
@@ -435,9 +438,10 @@ pub fn encode(img: &RgbImage, output: OutputFormat) -> Result<Vec<u8>, ImageErro
                     .write_image(img.as_raw(), w, h, ExtendedColorType::Rgb8)
             }
             OutputFormat::Jpeg(q) => return encode_jpeg(img, q),
+            OutputFormat::Raw => return Ok(img.as_raw().clone()),
         };
     result.map_err(|e| ImageError::Encode {
-        format: output.format().as_str().into(),
+        format: output.format().map_or("raw", ImageFormat::as_str).into(),
         message: e.to_string(),
     })?;
     Ok(buf)

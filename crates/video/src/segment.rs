@@ -16,7 +16,7 @@ pub struct EncodeSettings {
     /// The codec.
     pub codec: VideoCodec,
     /// Constant rate factor: 0–63 for AV1 (svt-av1's scale; LeRobot's default 30), the fixed
-    /// quantizer 0–51 for H.264. Lower is better quality and bigger files.
+    /// quantizer 0–51 for H.264 (default 23). Lower is better quality and bigger files.
     pub crf: u8,
     /// Frames from one keyframe to the next (LeRobot's `g`, default 2): random access decodes
     /// at most this many frames.
@@ -28,8 +28,8 @@ pub struct EncodeSettings {
 impl Default for EncodeSettings {
     fn default() -> Self {
         EncodeSettings {
-            codec: VideoCodec::Av1,
-            crf: 30,
+            codec: VideoCodec::H264,
+            crf: 23,
             gop: 2,
             speed: 10,
         }

@@ -7,8 +7,8 @@ use std::collections::HashSet;
 use super::parts::{check_unique_names, compile_part};
 use super::plan::{ActionPlan, CameraPlan, Plan, StreamKind, StreamPlan, TaskFile};
 use super::spec::{
-    ConfigSpec, Derive, EpisodesSpec, ImageFormat, ImagesSpec, MarkerWhen, SizeSpec, SyncSpec,
-    TaskSpec, TimeSource,
+    CameraFormat, ConfigSpec, Derive, EpisodesSpec, ImagesSpec, MarkerWhen, SizeSpec, SyncSpec,
+    TaskSpec, TimeSource, VideoCodecSpec, VideoOptions,
 };
 use crate::image::OutputFormat;
 use crate::time::secs_to_ns;
@@ -199,8 +199,21 @@ fn compile_cameras(
             }
             None => None,
         };
+        let video_only = |field: &str, set: bool| -> Result<(), Invalid> {
+            if set && c.format != CameraFormat::Video {
+                return Err(invalid(
+                    key(field),
+                    format!("`{field}` applies to `format = \"video\"` only"),
+                ));
+            }
+            Ok(())
+        };
+        video_only("codec", c.codec.is_some())?;
+        video_only("crf", c.crf.is_some())?;
+        video_only("gop", c.gop.is_some())?;
+        let mut video = None;
         let output = match c.format {
-            ImageFormat::Png => {
+            CameraFormat::Png => {
                 if c.quality.is_some() {
                     return Err(invalid(
                         key("quality"),
@@ -210,7 +223,7 @@ fn compile_cameras(
                 }
                 OutputFormat::Png(c.png_compression.unwrap_or_default())
             }
-            ImageFormat::Jpeg => {
+            CameraFormat::Jpeg => {
                 if c.png_compression.is_some() {
                     return Err(invalid(
                         key("png_compression"),
@@ -222,6 +235,48 @@ fn compile_cameras(
                     return Err(invalid(key("quality"), format!("{q}: expected 1 to 100")));
                 }
                 OutputFormat::Jpeg(q)
+            }
+            CameraFormat::Video => {
+                if c.quality.is_some() || c.png_compression.is_some() {
+                    return Err(invalid(
+                        key("format"),
+                        "`quality` and `png_compression` do not apply to `format = \"video\"` \
+                         (see `crf`)",
+                    ));
+                }
+                match resize {
+                    Some((w, h)) if w % 2 == 0 && h % 2 == 0 => {}
+                    Some((w, h)) => {
+                        return Err(invalid(
+                            key("resize"),
+                            format!("{w}×{h}: video (4:2:0) needs an even width and height"),
+                        ))
+                    }
+                    None => {
+                        return Err(invalid(
+                            key("resize"),
+                            "a video camera needs `resize` (one frame size per file)",
+                        ))
+                    }
+                }
+                let codec = c.codec.unwrap_or_default();
+                let (default_crf, max_crf) = match codec {
+                    VideoCodecSpec::Av1 => (30, 63),
+                    VideoCodecSpec::H264 => (23, 51),
+                };
+                let crf = c.crf.unwrap_or(default_crf);
+                if crf > max_crf {
+                    return Err(invalid(
+                        key("crf"),
+                        format!("{crf}: expected 0 to {max_crf}"),
+                    ));
+                }
+                let gop = c.gop.unwrap_or(2);
+                if !(1..=1000).contains(&gop) {
+                    return Err(invalid(key("gop"), format!("{gop}: expected 1 to 1000")));
+                }
+                video = Some(VideoOptions { codec, crf, gop });
+                OutputFormat::Raw
             }
         };
         let max_age_ns = match c.max_age {
@@ -243,6 +298,7 @@ fn compile_cameras(
             topic: c.topic.clone(),
             resize,
             output,
+            video,
         });
     }
     Ok(cameras)

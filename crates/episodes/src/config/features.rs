@@ -4,7 +4,7 @@
 use serde::Serialize;
 
 use super::load::ConvertConfig;
-use super::spec::ImageFormat;
+use super::spec::{ImageFormat, VideoOptions};
 
 /// One output feature, as the dataset writer needs it before any log is read.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -21,6 +21,9 @@ pub struct FeatureSpec {
     /// Images: `png` or `jpeg`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub image_format: Option<ImageFormat>,
+    /// Video cameras (`dtype = "video"`): the compression.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub video: Option<VideoOptions>,
 }
 
 /// Every output feature plus the fps, in a stable order: state, action, cameras.
@@ -60,6 +63,7 @@ impl ConvertConfig {
             shape: vec![names.len()],
             names: names.to_vec(),
             image_format: None,
+            video: None,
         };
         let mut features = vec![
             vector("observation.state", &self.plan.state_names),
@@ -68,13 +72,14 @@ impl ConvertConfig {
         for c in &self.plan.cameras {
             features.push(FeatureSpec {
                 key: c.key.clone(),
-                dtype: "image".into(),
+                dtype: if c.video.is_some() { "video" } else { "image" }.into(),
                 shape: c
                     .resize
                     .map(|(w, h)| vec![h as usize, w as usize, 3])
                     .unwrap_or_default(),
                 names: vec!["height".into(), "width".into(), "channels".into()],
-                image_format: Some(c.output.format()),
+                image_format: c.output.format(),
+                video: c.video,
             });
         }
         Features {

@@ -16,7 +16,7 @@ pub use load::ConvertConfig;
 pub use plan::CameraPlan;
 pub(crate) use plan::{ActionPlan, Plan, StreamKind};
 pub use spec::{
-    ActionSpec, CameraSpec, ChunkSpec, ConfigSpec, Derive, EpisodesSpec, ImageFormat, ImagesSpec,
-    MarkerWhen, OnErrorSpec, PartSpec, PngCompression, Policy, SizeSpec, StateSpec, SyncSpec,
-    TaskFileSpec, TaskSpec, TimeSource,
+    ActionSpec, CameraFormat, CameraSpec, ChunkSpec, ConfigSpec, Derive, EpisodesSpec, ImageFormat,
+    ImagesSpec, MarkerWhen, OnErrorSpec, PartSpec, PngCompression, Policy, SizeSpec, StateSpec,
+    SyncSpec, TaskFileSpec, TaskSpec, TimeSource, VideoCodecSpec, VideoOptions,
 };

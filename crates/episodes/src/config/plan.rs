@@ -43,8 +43,10 @@ pub struct CameraPlan {
     pub topic: String,
     /// Output size when resized.
     pub resize: Option<(u32, u32)>,
-    /// Output format and parameters.
+    /// Output format and parameters (raw RGB8 frames for a video camera).
     pub output: crate::image::OutputFormat,
+    /// Compression of a video camera.
+    pub video: Option<super::spec::VideoOptions>,
 }
 
 /// Where the action comes from.

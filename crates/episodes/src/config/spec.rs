@@ -36,6 +36,41 @@ pub enum Policy {
 
 pub use quovla_image::{ImageFormat, PngCompression};
 
+/// `format` of a camera: an image encoding per frame, or video.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraFormat {
+    /// PNG per frame, lossless (the default).
+    #[default]
+    Png,
+    /// JPEG per frame at `quality`.
+    Jpeg,
+    /// MP4 video (LeRobot's `video` feature) with `codec`, `crf` and `gop`.
+    Video,
+}
+
+/// `codec` of a video camera.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum VideoCodecSpec {
+    /// AV1 (LeRobot's default; rav1e without its assembly encodes slowly: bench/README.md).
+    Av1,
+    /// H.264 (quovla's default: OpenH264 encodes ~100× faster than rav1e here).
+    #[default]
+    H264,
+}
+
+/// A video camera's compression, resolved from the config with its defaults.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct VideoOptions {
+    /// The codec.
+    pub codec: VideoCodecSpec,
+    /// AV1: CRF 0–63 (default 30, LeRobot's); H.264: the fixed quantizer 0–51 (default 23).
+    pub crf: u8,
+    /// Frames between keyframes (default 2, LeRobot's `g`).
+    pub gop: u32,
+}
+
 /// How an action is derived from the state.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -227,7 +262,16 @@ pub struct CameraSpec {
     pub resize: Option<SizeSpec>,
     /// Output encoding.
     #[serde(default)]
-    pub format: ImageFormat,
+    pub format: CameraFormat,
+    /// Video codec; only with `format = "video"`.
+    #[serde(default)]
+    pub codec: Option<VideoCodecSpec>,
+    /// Video quality (AV1 CRF 0–63, H.264 QP 0–51); only with `format = "video"`.
+    #[serde(default)]
+    pub crf: Option<u8>,
+    /// Frames between keyframes; only with `format = "video"`.
+    #[serde(default)]
+    pub gop: Option<u32>,
     /// JPEG quality 1–100 (default 90); only with `format = "jpeg"`.
     #[serde(default)]
     pub quality: Option<u8>,
