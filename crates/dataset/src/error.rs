@@ -74,7 +74,7 @@ pub enum Error {
     },
     /// A video file could not be written, read or decoded (the error names the file).
     #[error(transparent)]
-    Video(#[from] quovla_video::VideoError),
+    Video(Box<quovla_video::VideoError>),
     /// An episode's frames of a video feature could not be read (the cause names the file
     /// and, for a frame not found, the timestamp).
     #[error("episode {episode}, {key}: {cause}")]
@@ -84,7 +84,7 @@ pub enum Error {
         /// The video feature.
         key: String,
         /// What went wrong (printed, not a source).
-        cause: quovla_video::VideoError,
+        cause: Box<quovla_video::VideoError>,
     },
 }
 
@@ -118,6 +118,12 @@ impl Error {
             path: path.into(),
             cause: source,
         }
+    }
+}
+
+impl From<quovla_video::VideoError> for Error {
+    fn from(e: quovla_video::VideoError) -> Self {
+        Error::Video(Box::new(e))
     }
 }
 

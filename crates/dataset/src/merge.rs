@@ -167,10 +167,11 @@ fn spec_from_dataset(dataset: &Dataset) -> Result<DatasetSpec> {
         extra: Vec::new(),
         cameras: Vec::new(),
     };
+    // Image bytes tell the image formats; video frames are not needed.
     let first = dataset
         .read_episodes(ReadOptions {
             images: true,
-            ..Default::default()
+            videos: false,
         })
         .next()
         .transpose()?;
@@ -299,13 +300,17 @@ mod tests {
             state: Some(VectorFeature::state(["x", "y"])),
             action: Some(VectorFeature::action(["x", "y"])),
             extra: vec![VectorFeature::new("observation.velocity", ["v"])],
-            cameras: vec![CameraFeature {
-                key: "observation.images.main".into(),
-                height: 4,
-                width: 6,
-                channels: 3,
-                image_format: ImageFormat::Png,
-            }],
+            cameras: vec![
+                CameraFeature {
+                    key: "observation.images.main".into(),
+                    height: 4,
+                    width: 6,
+                    channels: 3,
+                    image_format: ImageFormat::Png,
+                    video: None,
+                },
+                CameraFeature::video("side", 16, 16, Default::default()),
+            ],
         }
     }
 
@@ -327,7 +332,15 @@ mod tests {
             state: (0..frames * 2).map(|v| (v + i) as f32 * 0.5).collect(),
             action: (0..frames * 2).map(|v| (v * i) as f32 - 1.0).collect(),
             extra: vec![(0..frames).map(|v| v as f32).collect()],
-            images: vec![(0..frames).map(png).collect()],
+            // The video camera's frames as packed RGB8; merge copies their compressed
+            // samples, so the merged video files must equal one conversion's too.
+            images: vec![
+                (0..frames).map(png).collect(),
+                (0..frames)
+                    .map(|f| bytes::Bytes::from(vec![(i * 30 + f * 11) as u8; 16 * 16 * 3]))
+                    .collect(),
+            ],
+            videos: vec![],
             metadata,
         }
     }

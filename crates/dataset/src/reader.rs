@@ -658,7 +658,7 @@ impl VideoSource {
             let in_episode = |cause| Error::VideoEpisode {
                 episode: meta.episode_index,
                 key: key.clone(),
-                cause,
+                cause: Box::new(cause),
             };
             if self.open[slot].as_ref().is_none_or(|f| f.path() != path) {
                 self.open[slot] = Some(quovla_video::VideoFile::open(&path).map_err(in_episode)?);

@@ -177,7 +177,9 @@ impl DatasetSpec {
             if c.height == 0 || c.width == 0 || c.channels == 0 {
                 return Err(Error::Spec(format!("camera {:?} has a zero size", c.key)));
             }
-            if c.video.is_some() && (c.height % 2 != 0 || c.width % 2 != 0 || c.channels != 3) {
+            if c.video.is_some()
+                && (!c.height.is_multiple_of(2) || !c.width.is_multiple_of(2) || c.channels != 3)
+            {
                 return Err(Error::Spec(format!(
                     "video camera {:?} is {}×{}×{}: 4:2:0 video needs an even width and height and 3 channels",
                     c.key, c.width, c.height, c.channels

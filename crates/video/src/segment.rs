@@ -145,7 +145,7 @@ pub fn encode_segment(
     if frames.is_empty() {
         return Err(bad("a segment needs at least one frame".into()));
     }
-    if width % 2 != 0 || height % 2 != 0 {
+    if !width.is_multiple_of(2) || !height.is_multiple_of(2) {
         return Err(bad(format!(
             "4:2:0 video needs an even frame size, not {width}×{height}"
         )));

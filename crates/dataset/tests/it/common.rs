@@ -33,6 +33,7 @@ pub fn spec() -> DatasetSpec {
             width: CAM_W,
             channels: 3,
             image_format: ImageFormat::Png,
+            video: None,
         }],
     }
 }
@@ -76,6 +77,7 @@ pub fn episode(e: usize, n: usize, task: &str) -> Episode {
         images: vec![(0..n)
             .map(|f| png((e * 1000 + f) as u32, CAM_W, CAM_H))
             .collect()],
+        videos: vec![],
         metadata: [
             (
                 "source".to_string(),

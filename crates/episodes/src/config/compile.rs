@@ -245,7 +245,7 @@ fn compile_cameras(
                     ));
                 }
                 match resize {
-                    Some((w, h)) if w % 2 == 0 && h % 2 == 0 => {}
+                    Some((w, h)) if w.is_multiple_of(2) && h.is_multiple_of(2) => {}
                     Some((w, h)) => {
                         return Err(invalid(
                             key("resize"),

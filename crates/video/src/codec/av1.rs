@@ -25,7 +25,7 @@ pub(crate) fn encode(
     crf: u8,
     gop: u32,
     speed: u8,
-) -> Result<(Vec<(Vec<u8>, bool)>, Vec<u8>), String> {
+) -> Result<super::Encoded, String> {
     use rav1e::prelude::*;
     let first = frames.first().ok_or("no frames")?;
     let (width, height) = (first.width, first.height);

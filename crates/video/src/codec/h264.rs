@@ -44,14 +44,10 @@ fn annex_b_units(stream: &[u8]) -> Vec<&[u8]> {
 
 /// Encodes 4:2:0 frames at quantizer `crf` (0–51), an IDR every `gop` frames; returns one
 /// sample per frame (4-byte length-prefixed NAL units) with its keyframe flag, and `avcC`.
-pub(crate) fn encode(
-    frames: &[Yuv420],
-    crf: u8,
-    gop: u32,
-) -> Result<(Vec<(Vec<u8>, bool)>, Vec<u8>), String> {
+pub(crate) fn encode(frames: &[Yuv420], crf: u8, gop: u32) -> Result<super::Encoded, String> {
     let first = frames.first().ok_or("no frames")?;
     let (width, height) = (first.width, first.height);
-    if width % 2 != 0 || height % 2 != 0 {
+    if !width.is_multiple_of(2) || !height.is_multiple_of(2) {
         return Err(format!(
             "H.264 needs an even frame size, not {width}×{height}"
         ));
@@ -80,7 +76,7 @@ pub(crate) fn encode(
             ));
         }
         let src = YUVSlices::new((&f.y, &f.u, &f.v), (width, height), (width, cw, cw));
-        if i as u64 % u64::from(gop.max(1)) == 0 {
+        if (i as u64).is_multiple_of(u64::from(gop.max(1))) {
             encoder.force_intra_frame();
         }
         let stream = encoder

@@ -2,6 +2,10 @@
 //! decoder each, behind [`VideoCodec`] and [`Decoder`].
 
 pub(crate) mod av1;
+
+/// An encoder's output: each frame's sample with its keyframe flag, and the decoder
+/// configuration record.
+pub(crate) type Encoded = (Vec<(Vec<u8>, bool)>, Vec<u8>);
 pub(crate) mod h264;
 
 use crate::yuv::Yuv420;

@@ -79,8 +79,11 @@ impl<'a> Cursor<'a> {
     }
 }
 
-/// The child boxes of a payload, as `(type, payload)`; an error for a size that does not fit.
-pub(crate) fn children(data: &[u8]) -> Result<Vec<([u8; 4], &[u8])>, Short> {
+/// A box: its type and payload.
+pub(crate) type BoxRef<'a> = ([u8; 4], &'a [u8]);
+
+/// The child boxes of a payload; an error for a size that does not fit.
+pub(crate) fn children(data: &[u8]) -> Result<Vec<BoxRef<'_>>, Short> {
     let mut out = Vec::new();
     let mut c = Cursor::new(data);
     while c.remaining() > 0 {
