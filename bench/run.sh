@@ -20,6 +20,8 @@
 # --jobs and the floor's threads, default 2), CONVERT_REPEAT (runs of quovla convert, median;
 # default 1), PY_WORKERS (also run the Python script with a multiprocessing pool of this many
 # processes; default 2, 0 = no), SKIP_JOBS1=1 (no `quovla convert --jobs 1` line).
+# Video: SKIP_VIDEO=1 skips bench/bench_video.py (quovla convert to H.264 video vs LeRobot's
+# writer on the same frames; needs the pi05 venv, PI05_VENV, for LeRobot).
 #
 # Logs come from tools/gen_fixtures.py --large and are cached in bench/out/<kind>-<S>s/ (about
 # 1.6 GB for joint1k at 1500 s, 0.65 GB for images at 30 s, 0.56 GB for jpeg at 600 s); the tables
@@ -125,6 +127,19 @@ if [ "$SKIP_CONVERT" != 1 ]; then
   [ "${SKIP_JOBS1:-0}" = 1 ] && cargs+=(--no-jobs1)
   log "running convert (quovla, the codec floor, Python; table at the end)"
   "$PY" bench/bench_convert.py "${cargs[@]}"
+fi
+
+if [ "$SKIP_CONVERT" != 1 ] && [ "${SKIP_VIDEO:-0}" != 1 ]; then
+  # Video cameras: quovla convert to H.264 video (and to JPEG for the size reference) against
+  # LeRobot's own writer on the same frames, in LeRobot's venv (make pi05-venv).
+  PI05_PY=${PI05_VENV:-.venv-pi05}/bin/python
+  if [ -x "$PI05_PY" ]; then
+    log "running video (quovla convert to video vs LeRobot's writer; table at the end)"
+    "$PY" bench/bench_video.py --quovla "$TARGET/release/quovla" --log "$OUT/jpeg-${CONVERT_S}s/jpeg.mcap" \
+      --lerobot-python "$PI05_PY" --jobs "$CONVERT_JOBS" --work "$OUT/video" --out "$OUT/results-video.json"
+  else
+    log "no $PI05_PY (make pi05-venv): skipping the video bench"
+  fi
 fi
 
 if [ "${SKIP_DATA:-0}" != 1 ]; then
