@@ -69,7 +69,7 @@ pub use layout::{FeatureInfo, Features, Info};
 pub use merge::{merge, MergeSummary};
 pub use reader::{
     Dataset, EpisodeData, EpisodeMeta, EpisodeReader, ImageData, ReadOptions, VectorData,
-    VideoLocation,
+    VideoFrames, VideoLocation,
 };
 pub use restats::{compute_stats, restats, DatasetStats, RestatsSummary, NORM_STATS_PATH};
 pub use sha256::sha256_hex;

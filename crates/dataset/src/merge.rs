@@ -98,7 +98,7 @@ fn append_shard(
     for (local, data) in shard
         .read_episodes(ReadOptions {
             images: true,
-            videos: false,
+            videos: crate::reader::VideoFrames::Skip,
         })
         .enumerate()
     {
@@ -171,7 +171,7 @@ fn spec_from_dataset(dataset: &Dataset) -> Result<DatasetSpec> {
     let first = dataset
         .read_episodes(ReadOptions {
             images: true,
-            videos: false,
+            videos: crate::reader::VideoFrames::Skip,
         })
         .next()
         .transpose()?;

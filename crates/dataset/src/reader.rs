@@ -157,16 +157,27 @@ impl EpisodeData {
 pub struct ReadOptions {
     /// Read image columns (the bulk of the bytes); stats and chunking need only vectors.
     pub images: bool,
-    /// With `images`, also decode the video features' frames (merge copies the compressed
-    /// samples instead).
-    pub videos: bool,
+    /// With `images`, what to read of the video features.
+    pub videos: VideoFrames,
+}
+
+/// What [`ReadOptions`] reads of a video feature's frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VideoFrames {
+    /// Decoded, packed RGB8 ([`ImageData::rgb_size`] set): stats, validate.
+    Decoded,
+    /// [Frame units](quovla_video::decode_frame_unit), compressed, each decodable alone: the
+    /// chunk dataset's form.
+    Units,
+    /// Not read (merge copies the compressed samples itself).
+    Skip,
 }
 
 impl Default for ReadOptions {
     fn default() -> Self {
         ReadOptions {
             images: true,
-            videos: true,
+            videos: VideoFrames::Decoded,
         }
     }
 }
@@ -606,6 +617,8 @@ impl ColumnPlan {
 
 /// The video features of a dataset and the files last opened for them.
 struct VideoSource {
+    /// Frame units instead of decoded frames.
+    units: bool,
     root: PathBuf,
     template: String,
     /// Feature keys with their `(width, height)` from info.json.
@@ -626,10 +639,11 @@ impl VideoSource {
                 (k.to_string(), dim(1), dim(0))
             })
             .collect();
-        if !(options.images && options.videos) || features.is_empty() {
+        if !options.images || options.videos == VideoFrames::Skip || features.is_empty() {
             return None;
         }
         Some(VideoSource {
+            units: options.videos == VideoFrames::Units,
             root: ds.root.clone(),
             template: ds
                 .info
@@ -681,13 +695,17 @@ impl VideoSource {
                 .iter()
                 .map(|&t| loc.from_timestamp + f64::from(t))
                 .collect();
-            let frames = file
-                .frames_at(&times, quovla_video::DEFAULT_TOLERANCE_S)
-                .map_err(in_episode)?;
+            let tolerance = quovla_video::DEFAULT_TOLERANCE_S;
+            let frames = if self.units {
+                file.frame_units_at(&times, tolerance)
+            } else {
+                file.frames_at(&times, tolerance)
+            }
+            .map_err(in_episode)?;
             ep.images.push(ImageData {
                 key: key.clone(),
                 frames: frames.into_iter().map(Bytes::from).collect(),
-                rgb_size: Some((*width, *height)),
+                rgb_size: (!self.units).then_some((*width, *height)),
             });
         }
         Ok(())

@@ -346,6 +346,10 @@ fn round_half_even(x: f64) -> f64 {
 /// Decodes a PNG or JPEG frame to interleaved RGB8 (as LeRobot's `convert("RGB")`), with
 /// the decoder the converter uses ([`quovla_image::decode_encoded`]).
 pub fn decode_rgb(bytes: &[u8]) -> std::result::Result<(Vec<u8>, usize, usize), String> {
+    if quovla_video::is_frame_unit(bytes) {
+        let (rgb, w, h) = quovla_video::decode_frame_unit(bytes).map_err(|e| e.to_string())?;
+        return Ok((rgb, w as usize, h as usize));
+    }
     let rgb = quovla_image::decode_encoded(bytes).map_err(|e| e.to_string())?;
     let (w, h) = (rgb.width() as usize, rgb.height() as usize);
     Ok((rgb.into_raw(), w, h))

@@ -9,6 +9,8 @@
 //!   track's sample table, edit list and codec configuration; decodes the frames shown at given
 //!   timestamps ([`VideoFile::frames_at`]), picking as LeRobot does the frame nearest to each
 //!   timestamp within a tolerance.
+//! - [`VideoFile::frame_units_at`] / [`decode_frame_unit`]: one frame with the samples it
+//!   needs, decodable on its own (the chunk dataset's form of a video frame).
 //! - [`rgb_to_yuv420`] / [`yuv420_to_rgb`]: BT.601 limited range, what ffmpeg assumes for
 //!   untagged 8-bit video.
 //!
@@ -17,12 +19,16 @@
 
 mod codec;
 mod error;
+mod frame_unit;
 mod mp4;
 mod segment;
 mod yuv;
 
 pub use codec::{Decoder, VideoCodec};
 pub use error::VideoError;
+pub use frame_unit::{
+    check_frame_unit, decode_frame_unit, is_frame_unit, FRAME_UNIT_MAGIC, MAX_UNIT_SAMPLES,
+};
 pub use mp4::read::{Track, TrackSample, VideoFile};
 pub use mp4::write::Mp4Writer;
 pub use segment::{encode_segment, EncodeSettings, Sample, Segment};

@@ -166,7 +166,7 @@ impl Plan {
             ds.info()
                 .features
                 .iter()
-                // Video features are decoded and stored as PNG, like image features.
+                // Video features are stored as frame units (compressed, each decodable alone).
                 .filter(|(_, f)| f.dtype == "image" || f.dtype == "video")
                 .map(|(k, f)| (k.to_string(), f.clone()))
                 .collect()
@@ -250,7 +250,7 @@ fn write_rows(
     let mut rows = 0u64;
     for ep in ds.read_episodes(ReadOptions {
         images: !plan.camera_keys.is_empty(),
-        ..Default::default()
+        videos: crate::reader::VideoFrames::Units,
     }) {
         let ep = ep?;
         let n = ep.len();

@@ -2,7 +2,6 @@
 //! padded, its prompts looked up, and, batch by batch, the Arrow record batch of its rows
 //! with each row's action window and pad mask cut out.
 
-use std::borrow::Cow;
 use std::ops::Range;
 use std::path::Path;
 use std::sync::Arc;
@@ -62,8 +61,8 @@ pub(super) struct EpisodeRows<'a> {
     actions: Vec<f32>,
     /// The task prompt of each frame.
     prompts: Vec<&'a str>,
-    /// Encoded frames per camera (a video feature's decoded frames encoded as PNG here).
-    images: Vec<Cow<'a, [Bytes]>>,
+    /// Encoded frames per camera (a video feature's as frame units).
+    images: Vec<&'a [Bytes]>,
 }
 
 impl<'a> EpisodeRows<'a> {
@@ -108,16 +107,13 @@ impl<'a> EpisodeRows<'a> {
                     })
             })
             .collect::<std::result::Result<_, _>>()?;
-        let images: Vec<Cow<'a, [Bytes]>> = cameras
+        let images: Vec<&[Bytes]> = cameras
             .iter()
             .map(|k| {
-                let cam = episode.images(k).ok_or_else(|| missing(k))?;
-                match cam.rgb_size {
-                    None => Ok(Cow::Borrowed(cam.frames.as_slice())),
-                    Some(size) => decoded_as_png(cam, size)
-                        .map(Cow::Owned)
-                        .map_err(|m| bad_dim(k, m)),
-                }
+                episode
+                    .images(k)
+                    .map(|i| i.frames.as_slice())
+                    .ok_or_else(|| missing(k))
             })
             .collect::<Result<_>>()?;
         Ok(EpisodeRows {
@@ -197,35 +193,15 @@ impl<'a> EpisodeRows<'a> {
     }
 }
 
-/// A video feature's decoded frames (packed RGB8 of `size`) as PNG, in parallel: lossless, so
-/// the chunk dataset holds exactly the frames the video decodes to.
-fn decoded_as_png(
-    cam: &crate::reader::ImageData,
-    (width, height): (u32, u32),
-) -> std::result::Result<Vec<Bytes>, String> {
-    use rayon::prelude::*;
-    cam.frames
-        .par_iter()
-        .enumerate()
-        .map(|(i, rgb)| {
-            let img = quovla_image::RgbImage::from_raw(width, height, rgb.to_vec())
-                .ok_or_else(|| format!("decoded frame {i} is not {width}×{height} RGB"))?;
-            quovla_image::encode(
-                &img,
-                quovla_image::OutputFormat::Png(quovla_image::PngCompression::Fast),
-            )
-            .map(Bytes::from)
-            .map_err(|e| format!("frame {i}: {e}"))
-        })
-        .collect()
-}
-
-/// `frame-NNNNNN.jpg` or `.png` per frame (by the JPEG magic), as the frame dataset names them.
+/// `frame-NNNNNN.jpg`, `.png` or `.qvf` (a video frame unit) per frame, by the magic bytes, as
+/// the frame dataset names them.
 fn image_paths(rows: Range<usize>, frames: &[Bytes]) -> Vec<String> {
     rows.zip(frames)
         .map(|(t, b)| {
             let ext = if b.starts_with(&[0xFF, 0xD8]) {
                 "jpg"
+            } else if quovla_video::is_frame_unit(b) {
+                "qvf"
             } else {
                 "png"
             };

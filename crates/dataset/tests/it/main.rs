@@ -15,3 +15,4 @@ mod roundtrip;
 mod schemas;
 mod speed;
 mod validate;
+mod video;

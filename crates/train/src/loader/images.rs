@@ -1,6 +1,7 @@
-//! One camera frame as the model sees it: decoded (PNG/JPEG), `resize_with_pad` to the
-//! model's square side, optionally augmented, scaled to `[-1, 1]`, channels first. The
-//! decoding and resizing come from the image crate; this is the one place the loader calls it.
+//! One camera frame as the model sees it: decoded (PNG/JPEG, or a video frame unit of the
+//! chunk dataset), `resize_with_pad` to the model's square side, optionally augmented, scaled
+//! to `[-1, 1]`, channels first. The decoding and resizing come from the image and video
+//! crates; this is the one place the loader calls them.
 
 use quovla_image::{decode_rgb, resize_with_pad, ImageInput};
 use quovla_model::Rng;
@@ -28,11 +29,17 @@ pub(super) fn process_image(
     side: u32,
     augment: Option<(&AugmentConfig, bool, Rng)>,
 ) -> std::result::Result<Vec<f32>, String> {
-    let rgb = decode_rgb(&ImageInput::Compressed {
-        format: "",
-        data: bytes,
-    })
-    .map_err(|e| e.to_string())?;
+    let rgb = if quovla_video::is_frame_unit(bytes) {
+        // A video feature's frame in a chunk dataset: its group of pictures, decoded here.
+        let (rgb, w, h) = quovla_video::decode_frame_unit(bytes).map_err(|e| e.to_string())?;
+        quovla_image::RgbImage::from_raw(w, h, rgb).ok_or("decoded frame of the wrong size")?
+    } else {
+        decode_rgb(&ImageInput::Compressed {
+            format: "",
+            data: bytes,
+        })
+        .map_err(|e| e.to_string())?
+    };
     process_rgb(&rgb, side, augment)
 }
 

@@ -233,6 +233,37 @@ impl VideoFile {
             .collect()
     }
 
+    /// For each of `timestamps` (matched as [`frames_at`](Self::frames_at) matches them), a
+    /// [frame unit](crate::decode_frame_unit): the samples from the keyframe before the frame
+    /// up to it, so it decodes on its own.
+    pub fn frame_units_at(
+        &mut self,
+        timestamps: &[f64],
+        tolerance_s: f64,
+    ) -> Result<Vec<Vec<u8>>, VideoError> {
+        let mut out = Vec::with_capacity(timestamps.len());
+        for &t in timestamps {
+            let s = self.sample_at(t, tolerance_s)?;
+            let start = plan_runs(&self.track.samples, &[s], &self.path)?[0].0;
+            let mut fed: Vec<usize> = (start..=s).collect();
+            fed.sort_by_key(|&i| (self.track.samples[i].pts, i));
+            let rank = fed.iter().position(|&i| i == s).unwrap_or(0);
+            let samples = (start..=s)
+                .map(|i| self.read_sample(i))
+                .collect::<Result<Vec<_>, _>>()?;
+            let unit = crate::frame_unit::build(
+                self.track.codec,
+                (self.track.width, self.track.height),
+                &self.track.config,
+                &samples,
+                rank,
+            )
+            .map_err(|m| VideoError::format(&self.path, format!("frame at {t:.6} s: {m}")))?;
+            out.push(unit);
+        }
+        Ok(out)
+    }
+
     /// The samples shown in `[from_s, to_s)` seconds (half a frame's slack at both ends) as a
     /// segment, copied without decoding; for files without reordering (AV1, and H.264 without
     /// B-frames: every file quovla writes). The first must be a keyframe.

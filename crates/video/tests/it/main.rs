@@ -177,3 +177,39 @@ fn truncated_and_corrupted_files_give_errors_not_panics() {
         assert!(matches!(e, VideoError::Io { .. }), "{e}");
     }
 }
+
+#[test]
+fn frame_units_decode_alone_to_the_files_frames() {
+    let dir = TempDir::new("video-units");
+    for codec in [VideoCodec::Av1, VideoCodec::H264] {
+        let (path, _) = write_two_segments(&dir, codec);
+        let mut f = VideoFile::open(&path).expect("open");
+        let asked: Vec<f64> = (0..12).map(|i| i as f64 / 10.0).collect();
+        let frames = f.frames_at(&asked, DEFAULT_TOLERANCE_S).expect("frames");
+        let units = f
+            .frame_units_at(&asked, DEFAULT_TOLERANCE_S)
+            .expect("units");
+        for (i, (unit, want)) in units.iter().zip(&frames).enumerate() {
+            assert!(is_frame_unit(unit));
+            assert_eq!(check_frame_unit(unit).expect("structure"), (64, 48));
+            let (rgb, w, h) = decode_frame_unit(unit).expect("decode");
+            assert_eq!((w, h), (64, 48));
+            assert_eq!(&rgb, want, "{codec} frame {i}");
+        }
+        // Damage: every truncation and flipped bytes give errors (or a frame), never a panic.
+        let unit = &units[3];
+        for cut in 0..unit.len() {
+            assert!(decode_frame_unit(&unit[..cut]).is_err() || cut == unit.len());
+        }
+        let mut rng = 0x2545_f491_4f6c_dd1du64;
+        for _ in 0..500 {
+            let mut b = unit.clone();
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            let at = (rng % b.len() as u64) as usize;
+            b[at] ^= (rng >> 40) as u8 | 1;
+            let _ = decode_frame_unit(&b);
+        }
+    }
+}
