@@ -6,7 +6,7 @@
    video block and the episodes table's timestamps are what LeRobot writes; PyAV finds frame i of
    an episode at from_timestamp + i/fps.
 2. LeRobot -> quovla: a dataset LeRobot itself wrote (libsvtav1 and libx264) passes
-   `quovla validate --deep`, and the frames `quovla chunk` decodes match PyAV's decode of the same
+   `quovla validate --deep`, and the frame units `quovla chunk` writes (decoded by FFmpeg) match PyAV's decode of the same
    mp4 frame and the source frame LeRobot was given.
 3. Damage: a truncated or missing mp4 is an error naming the file, never a panic.
 """
@@ -24,7 +24,7 @@ import pytest
 
 from videolib import (CAM, FIXTURES, FPS, H, LENGTHS, W, assert_no_panic, assert_validates, decode_mp4,
                       error_findings, measured, nearest, png_rgb, psnr, read_data, read_episodes, source_frame,
-                      tensor_rgb, video_file)
+                      tensor_rgb, unit_rgb, video_file)
 
 CODECS = ["av1", "h264"]
 VIDEO_INFO_KEYS = {"video.height", "video.width", "video.codec", "video.pix_fmt", "video.is_depth_map",
@@ -235,7 +235,9 @@ def _chunk_frames(chunk: Path) -> dict[tuple[int, int], np.ndarray]:
     out = {}
     for ep, fi, cell in zip(data["episode_index"], data["frame_index"], data[CAM]):
         assert isinstance(cell, dict) and cell.get("bytes"), f"episode {ep} frame {fi}: {CAM} is {type(cell)}"
-        out[(int(ep), int(fi))] = png_rgb(cell["bytes"])
+        # A video feature's rows are frame units (compressed; decoded here by FFmpeg, not quovla).
+        assert cell["bytes"][:4] == b"QVF1", f"episode {ep} frame {fi}: not a frame unit"
+        out[(int(ep), int(fi))] = unit_rgb(cell["bytes"])
     return out
 
 

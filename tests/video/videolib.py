@@ -130,6 +130,40 @@ def png_rgb(data: bytes) -> np.ndarray:
         return np.asarray(im.convert("RGB"))
 
 
+def unit_rgb(data: bytes) -> np.ndarray:
+    """A quovla chunk dataset's video frame unit (crates/video/src/frame_unit.rs: `QVF1`, codec,
+    width, height, target rank, codec configuration, samples) decoded by FFmpeg through PyAV
+    (h264 / libdav1d with the avcC / av1C record as extradata), not by quovla: the frame at the
+    unit's target rank, RGB uint8 HxWx3 (PyAV's to_rgb conversion, as LeRobot's pyav backend)."""
+    import struct
+
+    import av
+
+    assert data[:4] == b"QVF1", f"not a frame unit: {data[:8]!r}"
+    codec, width, height, rank, config_len = struct.unpack(">BHHHI", data[4:15])
+    pos = 15
+    config = data[pos:pos + config_len]
+    pos += config_len
+    (n,) = struct.unpack(">H", data[pos:pos + 2])
+    pos += 2
+    samples = []
+    for _ in range(n):
+        (size,) = struct.unpack(">I", data[pos:pos + 4])
+        samples.append(data[pos + 4:pos + 4 + size])
+        pos += 4 + size
+    assert pos == len(data), "bytes after the unit's last sample"
+    ctx = av.CodecContext.create({0: "libdav1d", 1: "h264"}[codec], "r")
+    ctx.extradata = config
+    frames = []
+    for sample in samples:
+        frames.extend(ctx.decode(av.Packet(sample)))
+    frames.extend(ctx.decode(None))
+    assert len(frames) == n, f"{n} samples gave {len(frames)} frames"
+    rgb = frames[rank].to_ndarray(format="rgb24")
+    assert rgb.shape == (height, width, 3), f"{rgb.shape} vs {width}x{height}"
+    return rgb
+
+
 def tensor_rgb(t) -> np.ndarray:
     """A LeRobot camera tensor (float32 CxHxW in [0,1]) as uint8 HxWxC."""
     return np.clip(np.rint(t.permute(1, 2, 0).numpy().astype(np.float64) * 255.0), 0, 255).astype(np.uint8)
