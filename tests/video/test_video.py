@@ -307,3 +307,27 @@ def test_quovla_validate_reports_damaged_video(quovla, lerobot_video_dataset, tm
         f"{damage}d mp4: no error names {mp4.name}: findings {json.dumps(errs)[:3000]}; stderr {stderr[-2000:]}")
     measured(f"damage {codec}/{damage}: exit {proc.returncode}, "
              f"{(named[0]['message'] if named else stderr.strip().splitlines()[-1])[:200]}")
+
+
+@pytest.mark.parametrize("codec", CODECS)
+def test_quovla_validate_reports_an_episode_past_the_files_end(quovla, lerobot_video_dataset, tmp_path, codec):
+    """The episodes table says the last episode runs 10 s past the end of its mp4: a finding
+    naming the episode's range and the file, no panic."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "ds"
+    shutil.copytree(lerobot_video_dataset(codec), root)
+    path = next((root / "meta" / "episodes").glob("*/*.parquet"))
+    table = pq.read_table(path)
+    for name in (f"videos/{CAM}/from_timestamp", f"videos/{CAM}/to_timestamp"):
+        col = table.column(name).to_pylist()
+        col[-1] += 10.0
+        table = table.set_column(table.schema.get_field_index(name), name, pa.array(col, pa.float64()))
+    pq.write_table(table, path)
+    proc, report = quovla.validate(root)
+    assert_no_panic(proc, "validate --deep of an episode past its file's end")
+    errs = [f for f in error_findings(report) if "file-000.mp4" in f.get("message", "")]
+    assert errs and proc.returncode != 0, f"no error naming the mp4: {report}"
+    assert any(f.get("episode") == len(LENGTHS) - 1 for f in errs), errs
+    measured(f"range past the end {codec}: {errs[0]['message'][:200]}")

@@ -45,6 +45,93 @@ fn convert(output: &Path, extra: &[&str]) -> Output {
     quovla(&args)
 }
 
+/// fixtures/convert.toml with both cameras stored as video: `codec` for the main camera (the
+/// wrist camera keeps the default, H.264).
+fn video_config(dir: &Path, codec: &str) -> PathBuf {
+    let text = std::fs::read_to_string(repo().join("fixtures/convert.toml")).unwrap();
+    let text = text
+        .replace(
+            "format = \"png\"",
+            &format!("format = \"video\"\ncodec = \"{codec}\""),
+        )
+        .replace("format = \"jpeg\"\nquality = 90", "format = \"video\"");
+    assert_eq!(text.matches("format = \"video\"").count(), 2, "{text}");
+    let path = dir.join(format!("video-{codec}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn video_conversions_are_deterministic_and_shards_merge_to_the_same_bytes() {
+    let scratch = TempDir::new("convert-video");
+    let dir = scratch.path();
+    let fixtures = s(&repo().join("fixtures"));
+    for codec in ["h264", "av1"] {
+        let config = s(&video_config(dir, codec));
+        let run = |out: &Path, extra: &[&str]| {
+            let out = s(out);
+            let mut args = vec!["convert", "--config", &config, "--output", &out, "--quiet"];
+            args.extend_from_slice(extra);
+            args.push(&fixtures);
+            let o = quovla(&args);
+            assert_eq!(
+                o.status.code(),
+                Some(0),
+                "{}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+        };
+        let single = dir.join(format!("single-{codec}"));
+        run(&single, &[]);
+        let info: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(single.join("meta/info.json")).unwrap()).unwrap();
+        let main = &info["features"]["observation.images.main"];
+        assert_eq!(main["dtype"], "video");
+        assert_eq!(main["info"]["video.codec"], codec);
+        let o = quovla(&["validate", &s(&single), "--deep", "--json"]);
+        let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(
+            (o.status.code(), &report["errors"]),
+            (Some(0), &serde_json::json!(0)),
+            "{report}"
+        );
+        let want = tree(&single);
+        assert!(want.keys().any(|k| k.ends_with(".mp4")));
+        let one_thread = dir.join(format!("one-thread-{codec}"));
+        run(&one_thread, &["--jobs", "1"]);
+        assert!(
+            tree(&one_thread) == want,
+            "{codec}: thread count changed the output"
+        );
+        let shards: Vec<PathBuf> = (1..=2)
+            .map(|k| dir.join(format!("{codec}-shard-{k}")))
+            .collect();
+        for (k, shard) in shards.iter().enumerate() {
+            run(shard, &["--shard", &format!("{}/2", k + 1)]);
+        }
+        let merged = dir.join(format!("merged-{codec}"));
+        let (a, b, m) = (s(&shards[0]), s(&shards[1]), s(&merged));
+        let o = quovla(&["merge", &a, &b, "--output", &m, "--quiet"]);
+        assert_eq!(
+            o.status.code(),
+            Some(0),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let got = tree(&merged);
+        assert_eq!(
+            got.keys().collect::<Vec<_>>(),
+            want.keys().collect::<Vec<_>>()
+        );
+        for (path, bytes) in &want {
+            assert!(
+                got[path] == *bytes,
+                "{codec}: merged {path} differs from the single conversion"
+            );
+        }
+    }
+}
+
 #[test]
 fn converts_all_fixtures_deterministically_and_shards_merge_to_the_same_bytes() {
     let scratch = TempDir::new("convert-det");

@@ -206,3 +206,36 @@ fn a_truncated_or_missing_video_file_is_a_finding_naming_it() {
         "{err}"
     );
 }
+
+#[test]
+fn rows_off_the_video_grid_are_findings_naming_the_timestamp() {
+    let tmp = TempDir::new("video-grid");
+    let root = tmp.path().join("ds");
+    let mut w = DatasetWriter::create(
+        &root,
+        video_spec(quovla_video::VideoCodec::H264),
+        WriteOptions::default(),
+    )
+    .unwrap();
+    let mut ep = episode(0, 4, "task");
+    // Frame 2 claims 0.25 s; the video (10 fps) shows its frames at 0.2 and 0.3 s.
+    ep.timestamps = vec![0.0, 0.1, 0.25, 0.3];
+    ep.images.push((0..4).map(rgb).collect());
+    w.write_episode(&ep).unwrap();
+    w.finish().unwrap();
+    let report = validate(
+        &root,
+        &ValidateOptions {
+            deep: true,
+            ..Default::default()
+        },
+    );
+    let grid: Vec<_> = report
+        .findings
+        .iter()
+        .filter(|f| f.message.contains("0.250000") && f.message.contains("file-000.mp4"))
+        .collect();
+    assert!(!grid.is_empty(), "{:?}", report.findings);
+    assert_eq!(grid[0].episode, Some(0));
+    assert_eq!(grid[0].feature.as_deref(), Some("observation.images.side"));
+}
