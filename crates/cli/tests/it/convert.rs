@@ -35,6 +35,31 @@ fn tree(root: &Path) -> BTreeMap<String, Vec<u8>> {
     out
 }
 
+/// A command that must have succeeded: its stderr otherwise.
+fn assert_ok(o: &Output) {
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// `merged` holds exactly the files of `want`, byte for byte.
+fn assert_same_tree(merged: &Path, want: &BTreeMap<String, Vec<u8>>, what: &str) {
+    let got = tree(merged);
+    assert_eq!(
+        got.keys().collect::<Vec<_>>(),
+        want.keys().collect::<Vec<_>>()
+    );
+    for (path, bytes) in want {
+        assert!(
+            got[path] == *bytes,
+            "{what}: merged {path} differs from the single conversion"
+        );
+    }
+}
+
 fn convert(output: &Path, extra: &[&str]) -> Output {
     let config = s(&repo().join("fixtures/convert.toml"));
     let fixtures = s(&repo().join("fixtures"));
@@ -73,13 +98,7 @@ fn video_conversions_are_deterministic_and_shards_merge_to_the_same_bytes() {
             let mut args = vec!["convert", "--config", &config, "--output", &out, "--quiet"];
             args.extend_from_slice(extra);
             args.push(&fixtures);
-            let o = quovla(&args);
-            assert_eq!(
-                o.status.code(),
-                Some(0),
-                "{}",
-                String::from_utf8_lossy(&o.stderr)
-            );
+            assert_ok(&quovla(&args));
         };
         let single = dir.join(format!("single-{codec}"));
         run(&single, &[]);
@@ -111,24 +130,8 @@ fn video_conversions_are_deterministic_and_shards_merge_to_the_same_bytes() {
         }
         let merged = dir.join(format!("merged-{codec}"));
         let (a, b, m) = (s(&shards[0]), s(&shards[1]), s(&merged));
-        let o = quovla(&["merge", &a, &b, "--output", &m, "--quiet"]);
-        assert_eq!(
-            o.status.code(),
-            Some(0),
-            "{}",
-            String::from_utf8_lossy(&o.stderr)
-        );
-        let got = tree(&merged);
-        assert_eq!(
-            got.keys().collect::<Vec<_>>(),
-            want.keys().collect::<Vec<_>>()
-        );
-        for (path, bytes) in &want {
-            assert!(
-                got[path] == *bytes,
-                "{codec}: merged {path} differs from the single conversion"
-            );
-        }
+        assert_ok(&quovla(&["merge", &a, &b, "--output", &m, "--quiet"]));
+        assert_same_tree(&merged, &want, codec);
     }
 }
 
@@ -183,37 +186,15 @@ fn converts_all_fixtures_deterministically_and_shards_merge_to_the_same_bytes() 
     let shards: Vec<PathBuf> = (1..=3).map(|k| dir.join(format!("shard-{k}"))).collect();
     for (k, shard) in shards.iter().enumerate() {
         let spec = format!("{}/3", k + 1);
-        let o = convert(shard, &["--shard", &spec]);
-        assert_eq!(
-            o.status.code(),
-            Some(0),
-            "{}",
-            String::from_utf8_lossy(&o.stderr)
-        );
+        assert_ok(&convert(shard, &["--shard", &spec]));
     }
     let merged = dir.join("merged");
     let mut args = vec!["merge".to_string()];
     args.extend(shards.iter().map(|p| s(p)));
     args.extend(["--output".to_string(), s(&merged), "--quiet".to_string()]);
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let o = quovla(&args);
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let got = tree(&merged);
-    assert_eq!(
-        got.keys().collect::<Vec<_>>(),
-        want.keys().collect::<Vec<_>>()
-    );
-    for (path, bytes) in &want {
-        assert!(
-            got[path] == *bytes,
-            "merged {path} differs from the single conversion"
-        );
-    }
+    assert_ok(&quovla(&args));
+    assert_same_tree(&merged, &want, "image cameras");
 }
 
 #[test]
