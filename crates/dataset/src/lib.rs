@@ -13,7 +13,8 @@
 //! [`DatasetWriter`] builds a dataset in a temporary folder beside the target and renames it
 //! into place when [`DatasetWriter::finish`] succeeds, so a target is never half written;
 //! the same inputs give byte-identical files. [`Dataset`] reads ours and LeRobot's own v3.0
-//! datasets (Parquet-stored features; videos are not decoded). `docs/dataset-layout.md`
+//! datasets (Parquet-stored features, and video features decoded from their MP4 files through
+//! `quovla-video`). `docs/dataset-layout.md`
 //! describes every file and column and the choices made where LeRobot leaves room.
 //!
 //! ```no_run
