@@ -8,6 +8,7 @@
 //!   meta/tasks.parquet                      task (pandas index) -> task_index
 //!   meta/episodes/chunk-000/file-000.parquet   one row per episode (+ per-episode stats)
 //!   data/chunk-NNN/file-NNN.parquet         one row per frame, one row group per episode
+//!   videos/{key}/chunk-NNN/file-NNN.mp4     video cameras: many episodes per file
 //! ```
 //!
 //! [`DatasetWriter`] builds a dataset in a temporary folder beside the target and renames it

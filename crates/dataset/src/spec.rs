@@ -207,7 +207,7 @@ pub struct Episode {
     /// packed RGB8 frames, or nothing when [`videos`](Self::videos) holds its segment.
     pub images: Vec<Vec<Bytes>>,
     /// Per camera (spec order; may be shorter, or `None`): a video camera's frames already
-    /// compressed (merge copies them; [`crate::encode_videos`] fills them in parallel).
+    /// compressed (merge copies them this way; otherwise the writer compresses `images`).
     pub videos: Vec<Option<quovla_video::Segment>>,
     /// Provenance (source log, start/end ns, ...); written to the episodes table as one
     /// JSON column `quovla/metadata`.
