@@ -11,7 +11,7 @@
 use crate::codec::{Decoder, VideoCodec};
 use crate::error::VideoError;
 use crate::mp4::boxes::Cursor;
-use crate::yuv::{yuv420_to_rgb, Yuv420};
+use crate::yuv::Yuv420;
 
 /// The first bytes of a frame unit.
 pub const FRAME_UNIT_MAGIC: &[u8; 4] = b"QVF1";
@@ -152,14 +152,7 @@ pub fn decode_frame_unit(bytes: &[u8]) -> Result<(Vec<u8>, u32, u32), VideoError
             ),
         ));
     }
-    let (cw, _) = Yuv420::chroma_size(frame.width, frame.height);
-    let rgb = yuv420_to_rgb(
-        [&frame.y, &frame.u, &frame.v],
-        [frame.width, cw, cw],
-        frame.width,
-        frame.height,
-    )
-    .ok_or_else(|| {
+    let rgb = frame.to_rgb().ok_or_else(|| {
         err(
             unit.target_rank,
             "decoded planes shorter than the frame".into(),

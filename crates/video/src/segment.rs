@@ -3,11 +3,9 @@
 
 use bytes::Bytes;
 
-use std::collections::HashMap;
-
 use crate::codec::{av1, h264, VideoCodec};
 use crate::error::VideoError;
-use crate::mp4::read::{decode_run, plan_runs, Track, TrackSample};
+use crate::mp4::read::{decode_samples, Track, TrackSample};
 use crate::yuv::rgb_to_yuv420;
 
 /// How frames are compressed.
@@ -99,37 +97,18 @@ impl Segment {
                 .collect(),
             last_duration: 1,
         };
-        let mut needed: Vec<usize> = indices.to_vec();
-        needed.sort_unstable();
-        needed.dedup();
-        if let Some(&i) = needed.last().filter(|&&i| i >= self.samples.len()) {
+        if let Some(&i) = indices.iter().find(|&&i| i >= self.samples.len()) {
             return Err(VideoError::format(
                 path,
                 format!("no frame {i} in a segment of {}", self.samples.len()),
             ));
         }
-        let mut out = HashMap::new();
-        for run in plan_runs(&track.samples, &needed, path)? {
-            decode_run(
-                &track,
-                path,
-                &mut |i| Ok(self.samples[i].data.to_vec()),
-                run,
-                &needed,
-                &mut out,
-            )?;
-        }
-        indices
-            .iter()
-            .map(|i| {
-                out.get(i).cloned().ok_or_else(|| VideoError::Decode {
-                    path: path.to_path_buf(),
-                    sample: *i,
-                    codec: self.codec.name(),
-                    message: "the decoder gave no frame for it".into(),
-                })
-            })
-            .collect()
+        decode_samples(
+            &track,
+            path,
+            &mut |i| Ok(self.samples[i].data.to_vec()),
+            indices,
+        )
     }
 }
 

@@ -21,6 +21,18 @@ impl Yuv420 {
     pub fn chroma_size(width: usize, height: usize) -> (usize, usize) {
         (width.div_ceil(2), height.div_ceil(2))
     }
+
+    /// The picture as packed RGB8 ([`yuv420_to_rgb`] of its tightly packed planes); `None`
+    /// when a plane is shorter than its size.
+    pub fn to_rgb(&self) -> Option<Vec<u8>> {
+        let (cw, _) = Self::chroma_size(self.width, self.height);
+        yuv420_to_rgb(
+            [&self.y, &self.u, &self.v],
+            [self.width, cw, cw],
+            self.width,
+            self.height,
+        )
+    }
 }
 
 fn clamp_u8(v: i32) -> u8 {

@@ -14,7 +14,6 @@ use super::boxes::{child, children, fourcc, Cursor};
 use crate::codec::{Decoder, VideoCodec};
 use crate::error::VideoError;
 use crate::segment::{Sample, Segment};
-use crate::yuv::yuv420_to_rgb;
 
 /// The largest `moov` this reader loads (a day of 30 fps video needs ≈ 30 MiB of index).
 const MAX_MOOV_BYTES: u64 = 256 << 20;
@@ -185,52 +184,19 @@ impl VideoFile {
             .iter()
             .map(|&t| self.sample_at(t, tolerance_s))
             .collect::<Result<Vec<_>, _>>()?;
-        let mut needed: Vec<usize> = wanted.clone();
-        needed.sort_unstable();
-        needed.dedup();
-        let mut decoded: std::collections::HashMap<usize, Vec<u8>> =
-            std::collections::HashMap::new();
-        let mut runs: Vec<(usize, usize)> = Vec::new();
-        for &s in &needed {
-            let start = self.track.samples[..=s]
-                .iter()
-                .rposition(|x| x.keyframe)
-                .ok_or_else(|| {
-                    VideoError::format(&self.path, format!("sample {s} has no keyframe before it"))
-                })?;
-            match runs.last_mut() {
-                Some((_, end)) if start <= *end + 1 => *end = s,
-                _ => runs.push((start, s)),
-            }
-        }
         let track = &self.track;
         let (path, file) = (&self.path, &mut self.file);
-        for (start, end) in runs {
-            decode_run(
-                track,
-                path,
-                &mut |i| {
-                    let s = track.samples[i];
-                    let mut buf = vec![0u8; s.size as usize];
-                    read_exact_at(file, path, s.offset, &mut buf)?;
-                    Ok(buf)
-                },
-                (start, end),
-                &needed,
-                &mut decoded,
-            )?;
-        }
-        wanted
-            .iter()
-            .map(|i| {
-                decoded.get(i).cloned().ok_or_else(|| VideoError::Decode {
-                    path: self.path.clone(),
-                    sample: *i,
-                    codec: self.track.codec.name(),
-                    message: "the decoder gave no frame for it".into(),
-                })
-            })
-            .collect()
+        decode_samples(
+            track,
+            path,
+            &mut |i| {
+                let s = track.samples[i];
+                let mut buf = vec![0u8; s.size as usize];
+                read_exact_at(file, path, s.offset, &mut buf)?;
+                Ok(buf)
+            },
+            &wanted,
+        )
     }
 
     /// For each of `timestamps` (matched as [`frames_at`](Self::frames_at) matches them), a
@@ -309,9 +275,38 @@ impl VideoFile {
     }
 }
 
+/// Decodes the samples `wanted` (decode-order indices, any order, repeats allowed) of `track`
+/// into packed RGB8, one per entry (`read` gives each sample's bytes): each from the keyframe
+/// at or before it, overlapping runs decoded once.
+pub(crate) fn decode_samples(
+    track: &Track,
+    path: &Path,
+    read: &mut dyn FnMut(usize) -> Result<Vec<u8>, VideoError>,
+    wanted: &[usize],
+) -> Result<Vec<Vec<u8>>, VideoError> {
+    let mut needed = wanted.to_vec();
+    needed.sort_unstable();
+    needed.dedup();
+    let mut decoded = HashMap::new();
+    for run in plan_runs(&track.samples, &needed, path)? {
+        decode_run(track, path, read, run, &needed, &mut decoded)?;
+    }
+    wanted
+        .iter()
+        .map(|i| {
+            decoded.get(i).cloned().ok_or_else(|| VideoError::Decode {
+                path: path.to_path_buf(),
+                sample: *i,
+                codec: track.codec.name(),
+                message: "the decoder gave no frame for it".into(),
+            })
+        })
+        .collect()
+}
+
 /// Decodes samples `start..=end` of `track` in decode order (`read` gives each sample's bytes)
 /// and keeps the RGB of those in `needed` (sorted).
-pub(crate) fn decode_run(
+fn decode_run(
     track: &Track,
     path: &Path,
     read: &mut dyn FnMut(usize) -> Result<Vec<u8>, VideoError>,
@@ -359,14 +354,9 @@ pub(crate) fn decode_run(
                 ),
             ));
         }
-        let (cw, _) = crate::yuv::Yuv420::chroma_size(frame.width, frame.height);
-        let rgb = yuv420_to_rgb(
-            [&frame.y, &frame.u, &frame.v],
-            [frame.width, cw, cw],
-            frame.width,
-            frame.height,
-        )
-        .ok_or_else(|| err(i, "decoded planes shorter than the frame".into()))?;
+        let rgb = frame
+            .to_rgb()
+            .ok_or_else(|| err(i, "decoded planes shorter than the frame".into()))?;
         out.insert(i, rgb);
     }
     Ok(())
@@ -374,7 +364,7 @@ pub(crate) fn decode_run(
 
 /// Decode runs for the samples `needed` (sorted): each from the keyframe at or before it,
 /// overlapping runs joined.
-pub(crate) fn plan_runs(
+fn plan_runs(
     samples: &[TrackSample],
     needed: &[usize],
     path: &Path,
