@@ -225,6 +225,18 @@ fn default_video_mb() -> f64 {
 }
 
 impl Info {
+    /// The video features, in info.json order: key, width, height (from `shape`, 0 where
+    /// missing).
+    pub fn video_features(&self) -> impl Iterator<Item = (&str, u32, u32)> {
+        self.features
+            .iter()
+            .filter(|(_, f)| f.dtype == "video")
+            .map(|(k, f)| {
+                let dim = |i: usize| f.shape.get(i).copied().unwrap_or(0) as u32;
+                (k, dim(1), dim(0))
+            })
+    }
+
     /// Reads and checks `meta/info.json` of the dataset at `root`.
     pub fn read(root: &Path) -> Result<Info> {
         let path = root.join(INFO_PATH);

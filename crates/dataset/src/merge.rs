@@ -82,19 +82,7 @@ fn append_shard(
     let shard_reports = SyncReportFile::read(path)?;
     let metas = shard.episodes().to_vec();
     let mut frames = 0u64;
-    let video_keys: Vec<String> = shard
-        .info()
-        .features
-        .iter()
-        .filter(|(_, f)| f.dtype == "video")
-        .map(|(k, _)| k.to_string())
-        .collect();
-    let template = shard
-        .info()
-        .video_path
-        .clone()
-        .unwrap_or_else(|| layout::DEFAULT_VIDEO_PATH.into());
-    let mut open: Option<quovla_video::VideoFile> = None;
+    let mut video_files = crate::reader::VideoFiles::new(shard);
     for (local, data) in shard
         .read_episodes(ReadOptions {
             images: true,
@@ -109,24 +97,17 @@ fn append_shard(
         // The compressed samples are copied, not decoded and encoded again: a merge gives
         // the bytes one conversion gives.
         let mut videos = Vec::new();
-        for cam in &writer_cameras(writer) {
-            if !video_keys.contains(cam) {
+        for cam in &writer.spec().cameras {
+            if cam.video.is_none() {
                 videos.push(None);
                 continue;
             }
-            let loc = meta.videos.iter().find(|v| &v.key == cam).ok_or_else(|| {
-                Error::format(path, format!("episode {local}: no videos/{cam}/ columns"))
+            let key = &cam.key;
+            let loc = meta.videos.iter().find(|v| &v.key == key).ok_or_else(|| {
+                Error::format(path, format!("episode {local}: no videos/{key}/ columns"))
             })?;
-            let file = layout::join(
-                path,
-                &layout::video_file(&template, cam, loc.chunk_index, loc.file_index),
-            );
-            if open.as_ref().is_none_or(|f| f.path() != file) {
-                open = Some(quovla_video::VideoFile::open(&file)?);
-            }
-            if let Some(f) = open.as_mut() {
-                videos.push(Some(f.segment(loc.from_timestamp, loc.to_timestamp)?));
-            }
+            let file = video_files.open(loc)?;
+            videos.push(Some(file.segment(loc.from_timestamp, loc.to_timestamp)?));
         }
         let episode = Episode {
             task: meta.tasks.first().cloned().unwrap_or_default(),
@@ -252,16 +233,6 @@ fn spec_from_dataset(dataset: &Dataset) -> Result<DatasetSpec> {
         }
     }
     Ok(spec)
-}
-
-/// The keys of the writer's cameras, in spec order.
-fn writer_cameras(writer: &DatasetWriter) -> Vec<String> {
-    writer
-        .spec()
-        .cameras
-        .iter()
-        .map(|c| c.key.clone())
-        .collect()
 }
 
 /// Each camera's frames in the writer's spec order (a video camera's are empty: its segment

@@ -90,17 +90,6 @@ pub struct ImageData {
     pub rgb_size: Option<(u32, u32)>,
 }
 
-impl ImageData {
-    /// Frame `i` as packed RGB8 with its width and height (image features are decoded).
-    pub fn rgb(&self, i: usize) -> std::result::Result<(Vec<u8>, usize, usize), String> {
-        let f = self.frames.get(i).ok_or_else(|| format!("no frame {i}"))?;
-        match self.rgb_size {
-            Some((w, h)) => Ok((f.to_vec(), w as usize, h as usize)),
-            None => crate::stats::decode_rgb(f),
-        }
-    }
-}
-
 /// All frames of one episode, column by column.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct EpisodeData {
@@ -198,12 +187,7 @@ impl Dataset {
     pub fn open(root: &Path) -> Result<Dataset> {
         let info = Info::read(root)?;
         let tasks = read_tasks(&layout::join(root, layout::TASKS_PATH))?;
-        let video_keys: Vec<String> = info
-            .features
-            .iter()
-            .filter(|(_, f)| f.dtype == "video")
-            .map(|(k, _)| k.to_string())
-            .collect();
+        let video_keys: Vec<String> = info.video_features().map(|(k, ..)| k.into()).collect();
         let episodes = read_episodes(root, &video_keys)?;
         let stats_path = layout::join(root, layout::STATS_PATH);
         let stats = match std::fs::read(&stats_path) {
@@ -615,74 +599,101 @@ impl ColumnPlan {
     }
 }
 
-/// The video features of a dataset and the files last opened for them.
-struct VideoSource {
-    /// Frame units instead of decoded frames.
-    units: bool,
+/// The MP4 files of a dataset's video features: the file an episode's frames are in, and the
+/// file last opened per feature kept open (an episode's cameras alternate; the episodes of one
+/// file come in a row). The one place that resolves `video_path` (reader, merge, validate).
+pub(crate) struct VideoFiles {
     root: PathBuf,
     template: String,
-    /// Feature keys with their `(width, height)` from info.json.
-    features: Vec<(String, u32, u32)>,
-    /// Per feature, the file last opened (episodes of one file come in a row).
-    open: Vec<Option<quovla_video::VideoFile>>,
+    open: std::collections::HashMap<String, quovla_video::VideoFile>,
 }
 
-impl VideoSource {
-    fn new(ds: &Dataset, options: ReadOptions) -> Option<VideoSource> {
-        let features: Vec<(String, u32, u32)> = ds
-            .info
-            .features
-            .iter()
-            .filter(|(_, f)| f.dtype == "video")
-            .map(|(k, f)| {
-                let dim = |i: usize| f.shape.get(i).copied().unwrap_or(0) as u32;
-                (k.to_string(), dim(1), dim(0))
-            })
-            .collect();
-        if !options.images || options.videos == VideoFrames::Skip || features.is_empty() {
-            return None;
-        }
-        Some(VideoSource {
-            units: options.videos == VideoFrames::Units,
+impl VideoFiles {
+    pub(crate) fn new(ds: &Dataset) -> VideoFiles {
+        VideoFiles {
             root: ds.root.clone(),
             template: ds
                 .info
                 .video_path
                 .clone()
                 .unwrap_or_else(|| layout::DEFAULT_VIDEO_PATH.into()),
-            open: features.iter().map(|_| None).collect(),
+            open: Default::default(),
+        }
+    }
+
+    /// The file `loc` points into.
+    pub(crate) fn path(&self, loc: &VideoLocation) -> PathBuf {
+        layout::join(
+            &self.root,
+            &layout::video_file(&self.template, &loc.key, loc.chunk_index, loc.file_index),
+        )
+    }
+
+    /// That file, opened, or its feature's open one when it is the same.
+    pub(crate) fn open(
+        &mut self,
+        loc: &VideoLocation,
+    ) -> std::result::Result<&mut quovla_video::VideoFile, quovla_video::VideoError> {
+        let path = self.path(loc);
+        match self.open.entry(loc.key.clone()) {
+            std::collections::hash_map::Entry::Occupied(mut e) => {
+                if e.get().path() != path {
+                    e.insert(quovla_video::VideoFile::open(&path)?);
+                }
+                Ok(e.into_mut())
+            }
+            std::collections::hash_map::Entry::Vacant(e) => {
+                Ok(e.insert(quovla_video::VideoFile::open(&path)?))
+            }
+        }
+    }
+}
+
+/// The video features a reader decodes, and their files.
+struct VideoSource {
+    /// Frame units instead of decoded frames.
+    units: bool,
+    /// Feature keys with their `(width, height)` from info.json.
+    features: Vec<(String, u32, u32)>,
+    files: VideoFiles,
+}
+
+impl VideoSource {
+    fn new(ds: &Dataset, options: ReadOptions) -> Option<VideoSource> {
+        let features: Vec<(String, u32, u32)> = ds
+            .info
+            .video_features()
+            .map(|(k, w, h)| (k.to_string(), w, h))
+            .collect();
+        if !options.images || options.videos == VideoFrames::Skip || features.is_empty() {
+            return None;
+        }
+        Some(VideoSource {
+            units: options.videos == VideoFrames::Units,
             features,
+            files: VideoFiles::new(ds),
         })
     }
 
     /// Decodes every video feature's frame at each row's timestamp (`from_timestamp +
     /// timestamp`, matched within LeRobot's tolerance) into `ep.images`.
     fn decode(&mut self, meta: &EpisodeMeta, ep: &mut EpisodeData) -> Result<()> {
-        for (slot, (key, width, height)) in self.features.iter().enumerate() {
+        for (key, width, height) in &self.features {
             let loc = meta.videos.iter().find(|v| &v.key == key).ok_or_else(|| {
                 Error::format(
-                    layout::join(&self.root, layout::EPISODES_DIR),
+                    layout::join(&self.files.root, layout::EPISODES_DIR),
                     format!("episode {}: no videos/{key}/ columns", meta.episode_index),
                 )
             })?;
-            let path = layout::join(
-                &self.root,
-                &layout::video_file(&self.template, key, loc.chunk_index, loc.file_index),
-            );
             let in_episode = |cause| Error::VideoEpisode {
                 episode: meta.episode_index,
                 key: key.clone(),
                 cause: Box::new(cause),
             };
-            if self.open[slot].as_ref().is_none_or(|f| f.path() != path) {
-                self.open[slot] = Some(quovla_video::VideoFile::open(&path).map_err(in_episode)?);
-            }
-            let Some(file) = self.open[slot].as_mut() else {
-                continue;
-            };
+            let file = self.files.open(loc).map_err(in_episode)?;
             if (file.track().width, file.track().height) != (*width, *height) {
                 return Err(Error::format(
-                    &path,
+                    file.path(),
                     format!(
                         "{key}: {}×{} video, info.json says {width}×{height}",
                         file.track().width,

@@ -3,11 +3,11 @@
 //! LeRobot's tolerance and decodes (every frame with `--deep`, LeRobot's stats sample
 //! otherwise); the decoded sample feeds the stats recomputation.
 
-use std::collections::HashMap;
+use std::collections::HashSet;
 use std::path::PathBuf;
 
-use crate::layout::{self, Info};
-use crate::reader::{Dataset, ReadOptions};
+use crate::layout::Info;
+use crate::reader::{Dataset, ReadOptions, VideoFiles};
 use crate::restats::StatsAccumulator;
 use crate::stats;
 
@@ -22,23 +22,13 @@ pub(super) fn check_videos(
     options: &ValidateOptions,
     f: &mut Findings,
 ) {
-    let features: Vec<(&str, u32, u32)> = info
-        .features
-        .iter()
-        .filter(|(_, feat)| feat.dtype == "video")
-        .map(|(k, feat)| {
-            let dim = |i: usize| feat.shape.get(i).copied().unwrap_or(0) as u32;
-            (k, dim(1), dim(0))
-        })
-        .collect();
+    let features: Vec<(&str, u32, u32)> = info.video_features().collect();
     if features.is_empty() {
         return;
     }
-    let template = info
-        .video_path
-        .clone()
-        .unwrap_or_else(|| layout::DEFAULT_VIDEO_PATH.into());
-    let mut files: HashMap<PathBuf, Option<quovla_video::VideoFile>> = HashMap::new();
+    let mut files = VideoFiles::new(ds);
+    // Files that could not be opened: reported once, their episodes skipped.
+    let mut unusable: HashSet<PathBuf> = HashSet::new();
     let metas = ds.episodes();
     for ep in ds.read_episodes(ReadOptions {
         images: false,
@@ -57,20 +47,18 @@ pub(super) fn check_videos(
             let Some(loc) = meta.videos.iter().find(|v| v.key == key) else {
                 continue;
             };
-            let path = layout::join(
-                ds.root(),
-                &layout::video_file(&template, key, loc.chunk_index, loc.file_index),
-            );
-            let file = files.entry(path.clone()).or_insert_with(|| {
-                match quovla_video::VideoFile::open(&path) {
-                    Ok(v) => Some(v),
-                    Err(e) => {
-                        f.error(Check::Images, At::feature(key), e.to_string());
-                        None
-                    }
+            let path = files.path(loc);
+            if unusable.contains(&path) {
+                continue;
+            }
+            let file = match files.open(loc) {
+                Ok(file) => file,
+                Err(e) => {
+                    f.error(Check::Images, At::feature(key), e.to_string());
+                    unusable.insert(path);
+                    continue;
                 }
-            });
-            let Some(file) = file.as_mut() else { continue };
+            };
             if (file.track().width, file.track().height) != (width, height) {
                 f.error(
                     Check::Images,
