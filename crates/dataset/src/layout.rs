@@ -96,6 +96,11 @@ pub struct FeatureInfo {
 }
 
 impl FeatureInfo {
+    /// A camera: an `image` feature, or a `video` one (per-channel image stats for both).
+    pub fn is_camera(&self) -> bool {
+        self.dtype == "image" || self.dtype == "video"
+    }
+
     /// Dimension names when `names` is a list of strings, or an object holding exactly one
     /// such list (LeRobot v2 style `{"motors": [...]}`).
     pub fn name_list(&self) -> Option<Vec<String>> {

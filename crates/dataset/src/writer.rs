@@ -653,11 +653,7 @@ impl DatasetWriter {
                     fps,
                 )?);
                 v.current = (chunk, file);
-                v.next = if file + 1 == u64::from(self.options.chunks_size) {
-                    (chunk + 1, 0)
-                } else {
-                    (chunk, file + 1)
-                };
+                v.next = next_chunk_file((chunk, file), self.options.chunks_size);
             }
             let Some(w) = v.writer.as_mut() else {
                 return Err(Error::Spec("no open video file".into()));
@@ -706,12 +702,7 @@ impl DatasetWriter {
                 Some(self.props.clone()),
             )
             .map_err(|e| Error::parquet(&path, e))?;
-            // LeRobot's update_chunk_file_indices.
-            self.next_file = if file + 1 == u64::from(self.options.chunks_size) {
-                (chunk + 1, 0)
-            } else {
-                (chunk, file + 1)
-            };
+            self.next_file = next_chunk_file((chunk, file), self.options.chunks_size);
             self.data_files.push(rel);
             self.current = Some(DataFile {
                 writer,
@@ -861,10 +852,7 @@ impl DatasetWriter {
         let mut action = None;
         for ((key, f), s) in self.features.iter().zip(self.dataset_stats()?) {
             if let Some(s) = s {
-                m.insert(
-                    key.to_string(),
-                    s.to_json(f.dtype == "image" || f.dtype == "video"),
-                );
+                m.insert(key.to_string(), s.to_json(f.is_camera()));
                 match key {
                     crate::spec::STATE_KEY => state = Some(s),
                     crate::spec::ACTION_KEY => action = Some(s),
@@ -958,7 +946,7 @@ impl DatasetWriter {
             }
         }
         for (fi, (key, f)) in self.features.iter().enumerate() {
-            let image = f.dtype == "image" || f.dtype == "video";
+            let image = f.is_camera();
             let int = f.dtype == "int64";
             let names = ["min", "max", "mean", "std", "count"]
                 .into_iter()
@@ -1038,6 +1026,16 @@ const PANDAS_TASKS_METADATA: &str = concat!(
     env!("CARGO_PKG_VERSION"),
     "\"}}"
 );
+
+/// The (chunk, file) after `(chunk, file)`, `chunks_size` files per chunk folder: LeRobot's
+/// `update_chunk_file_indices`, for data and video files alike.
+fn next_chunk_file((chunk, file): (u64, u64), chunks_size: u32) -> (u64, u64) {
+    if file + 1 == u64::from(chunks_size) {
+        (chunk + 1, 0)
+    } else {
+        (chunk, file + 1)
+    }
+}
 
 fn image_fields() -> Fields {
     match schema::image_type() {

@@ -167,7 +167,7 @@ impl Plan {
                 .features
                 .iter()
                 // Video features are stored as frame units (compressed, each decodable alone).
-                .filter(|(_, f)| f.dtype == "image" || f.dtype == "video")
+                .filter(|(_, f)| f.is_camera())
                 .map(|(k, f)| (k.to_string(), f.clone()))
                 .collect()
         } else {
