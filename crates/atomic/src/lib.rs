@@ -11,6 +11,7 @@
 //!   existing target is moved aside first and deleted after, put back if the rename fails).
 //! - [`replace_file`]: one file written beside its target and renamed over it.
 //! - [`write_synced`], [`sync_file`], [`sync_dir`]: the durability steps in between.
+//! - [`clean_stale`], [`clean_stale_in`]: the next run's clean-up after a killed one.
 
 use std::fs::File;
 use std::io::Write;
@@ -218,6 +219,149 @@ pub fn sync_dir(dir: &Path) {
     }
 }
 
+/// What [`clean_stale`] did with an entry a killed process left beside a target.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum StaleTemp {
+    /// A temporary of a process that is gone, deleted.
+    Removed {
+        /// The deleted entry.
+        path: PathBuf,
+        /// The process that made it.
+        pid: u32,
+    },
+    /// The previous output, moved aside by a process killed between [`StagedDir::publish`]'s
+    /// two renames, put back at its (missing) target.
+    Restored {
+        /// Where it was.
+        from: PathBuf,
+        /// Where it is again.
+        target: PathBuf,
+        /// The process that moved it.
+        pid: u32,
+    },
+}
+
+impl std::fmt::Display for StaleTemp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            StaleTemp::Removed { path, pid } => write!(
+                f,
+                "removed {}, left by process {pid}, which is gone",
+                path.display()
+            ),
+            StaleTemp::Restored { from, target, pid } => write!(
+                f,
+                "put {} back at {} (process {pid} was killed while replacing it)",
+                from.display(),
+                target.display()
+            ),
+        }
+    }
+}
+
+/// A temporary's name taken apart: `.<target>.tmp-<pid>[-<n>][.old]`.
+struct TempName<'a> {
+    target: &'a str,
+    pid: u32,
+    moved_aside: bool,
+}
+
+fn parse_temp_name(name: &str) -> Option<TempName<'_>> {
+    let rest = name.strip_prefix('.')?;
+    let at = rest.rfind(".tmp-")?;
+    let (target, tail) = (&rest[..at], &rest[at + ".tmp-".len()..]);
+    let (tail, moved_aside) = match tail.strip_suffix(".old") {
+        Some(t) => (t, true),
+        None => (tail, false),
+    };
+    let (pid, seq) = match tail.split_once('-') {
+        Some((pid, seq)) => (pid, Some(seq)),
+        None => (tail, None),
+    };
+    let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    if target.is_empty() || !digits(pid) || !seq.is_none_or(digits) {
+        return None;
+    }
+    Some(TempName {
+        target,
+        pid: pid.parse().ok()?,
+        moved_aside,
+    })
+}
+
+/// Whether process `pid` may still be running. Only Linux is asked (`/proc`); elsewhere every
+/// process counts as running, so nothing is ever deleted there.
+fn process_may_run(pid: u32) -> bool {
+    if pid == std::process::id() {
+        return true;
+    }
+    if cfg!(target_os = "linux") {
+        Path::new("/proc").join(pid.to_string()).exists()
+    } else {
+        true
+    }
+}
+
+/// Cleans up what killed processes left beside `target`: each `.<name>.tmp-<pid>[-<n>]` entry
+/// whose process is gone is deleted, and an old output moved aside (`….old`) is put back when
+/// the target is missing (deleted when it is not). Returns what was done, for the caller to
+/// say so.
+pub fn clean_stale(target: &Path) -> Result<Vec<StaleTemp>, AtomicError> {
+    let name = file_name_of(target)?;
+    clean_stale_matching(&parent_of(target), Some(&name))
+}
+
+/// [`clean_stale`] for every target inside `dir` (a run's checkpoints, whose names change
+/// step by step). A missing `dir` has nothing to clean.
+pub fn clean_stale_in(dir: &Path) -> Result<Vec<StaleTemp>, AtomicError> {
+    clean_stale_matching(dir, None)
+}
+
+fn clean_stale_matching(dir: &Path, only: Option<&str>) -> Result<Vec<StaleTemp>, AtomicError> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(AtomicError::io(dir, e)),
+    };
+    let mut names: Vec<String> = entries
+        .filter_map(|e| e.ok())
+        .filter_map(|e| e.file_name().into_string().ok())
+        .collect();
+    // Moved-aside outputs first: one is put back before its sibling temporary goes.
+    names.sort_by_key(|n| (!n.ends_with(".old"), n.clone()));
+    let mut done = Vec::new();
+    for name in &names {
+        let Some(temp) = parse_temp_name(name) else {
+            continue;
+        };
+        if only.is_some_and(|t| t != temp.target) || process_may_run(temp.pid) {
+            continue;
+        }
+        let path = dir.join(name);
+        let target = dir.join(temp.target);
+        if temp.moved_aside && target.symlink_metadata().is_err() {
+            std::fs::rename(&path, &target).map_err(|e| AtomicError::io(&path, e))?;
+            done.push(StaleTemp::Restored {
+                from: path,
+                target,
+                pid: temp.pid,
+            });
+            continue;
+        }
+        let removed = if path.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+        removed.map_err(|e| AtomicError::io(&path, e))?;
+        done.push(StaleTemp::Removed {
+            path,
+            pid: temp.pid,
+        });
+    }
+    Ok(done)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -309,4 +453,66 @@ mod tests {
         assert_eq!(std::fs::read(&path).expect("read"), b"two");
         assert_eq!(entries(&root), ["stats.json"]);
     }
+
+    /// The pid of a process that has exited.
+    fn dead_pid() -> u32 {
+        let mut child = std::process::Command::new("true").spawn().expect("spawn true");
+        let pid = child.id();
+        child.wait().expect("wait");
+        pid
+    }
+
+    #[test]
+    fn stale_temporaries_of_dead_processes_are_removed_and_live_ones_kept() {
+        let dir = scratch("stale");
+        let dead = dead_pid();
+        let me = std::process::id();
+        let target = dir.join("ds");
+        std::fs::create_dir_all(&target).expect("target");
+        for name in [
+            format!(".ds.tmp-{dead}"),
+            format!(".ds.tmp-{dead}-3"),
+            format!(".ds.tmp-{me}"),
+            format!(".other.tmp-{dead}"),
+            format!(".ds.tmp-x{dead}"),
+        ] {
+            std::fs::create_dir_all(dir.join(&name).join("data")).expect("temp");
+        }
+        std::fs::write(dir.join(format!(".ds.tmp-{dead}-9.old")), b"old").expect("aside");
+        let done = clean_stale(&target).expect("clean");
+        assert_eq!(done.len(), 3, "{done:?}");
+        assert!(done
+            .iter()
+            .all(|d| matches!(d, StaleTemp::Removed { pid, .. } if *pid == dead)));
+        assert!(done[0].to_string().contains("which is gone"));
+        let mut kept = vec![
+            format!(".ds.tmp-x{dead}"),
+            format!(".ds.tmp-{me}"),
+            format!(".other.tmp-{dead}"),
+            "ds".to_string(),
+        ];
+        kept.sort();
+        assert_eq!(entries(&dir), kept);
+        // The whole folder: the other target's temporary goes too.
+        let done = clean_stale_in(&dir).expect("clean dir");
+        assert_eq!(done.len(), 1, "{done:?}");
+        assert!(clean_stale_in(&dir.join("missing")).expect("missing").is_empty());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn an_old_output_moved_aside_by_a_killed_publish_is_put_back() {
+        let dir = scratch("restore");
+        let dead = dead_pid();
+        let aside = dir.join(format!(".ds.tmp-{dead}.old"));
+        std::fs::create_dir_all(aside.join("meta")).expect("aside");
+        std::fs::create_dir_all(dir.join(format!(".ds.tmp-{dead}"))).expect("new");
+        let done = clean_stale(&dir.join("ds")).expect("clean");
+        assert_eq!(done.len(), 2, "{done:?}");
+        assert!(matches!(&done[0], StaleTemp::Restored { target, .. } if *target == dir.join("ds")));
+        assert!(dir.join("ds/meta").is_dir());
+        assert_eq!(entries(&dir), vec!["ds".to_string()]);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
 }

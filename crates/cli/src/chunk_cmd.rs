@@ -108,6 +108,7 @@ struct ChunkJson<'a> {
 /// Runs `quovla chunk`.
 pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let options = args.options();
+    crate::stale::clean_beside(&args.output);
     let s =
         quovla_dataset::build_chunks(&args.dataset, &args.output, &options).with_context(|| {
             format!(

@@ -91,6 +91,7 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
     // One pool of worker threads, not two spinning against each other (bench/README.md).
     crate::process::share_one_pool();
     let config = TrainConfig::load(&args.config)?;
+    crate::stale::clean_inside(&config.output.join(quovla_train::checkpoint::CHECKPOINTS_DIR));
     let options = TrainOptions {
         resume: args.resume,
         stop_at: args.stop_at,
@@ -99,7 +100,6 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
     let show = !args.quiet && std::io::stderr().is_terminal();
     let bar = indicatif::ProgressBar::hidden();
     let mut lines = Vec::new();
-    let mut warned_truncation = false;
     // The whole run on a rayon worker, so the products' parallel calls do not cross threads.
     let summary = quovla_model::threads::on_worker(|| train(&config, &options, |event| match event {
         Event::Start { step, total, parameters } => {
@@ -117,12 +117,6 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
             }
         }
         Event::Step(r) => {
-            if r.truncated_prompts > 0 && !warned_truncation {
-                warned_truncation = true;
-                bar.suspend(|| {
-                    eprintln!("warning: step {}: {} prompts cut to the preset's max_token_len", r.step, r.truncated_prompts)
-                });
-            }
             bar.set_position(r.step);
             bar.set_message(format!(
                 "loss {:.4} l_q {:.4} l_tc {:.4} g {:.3} lr {:.2e} {:.1} samples/s",
@@ -139,6 +133,9 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
             }
             lines.push(line);
         }
+        Event::ValidationOff(reason) => {
+            bar.suspend(|| eprintln!("warning: {reason}"));
+        }
         Event::Checkpoint(dir) => {
             if !args.quiet {
                 bar.suspend(|| eprintln!("checkpoint {}", dir.display()));
@@ -147,6 +144,12 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
     }))
     .with_context(|| format!("training with {}", args.config.display()))?;
     bar.finish_and_clear();
+    if summary.prompts_cut > 0 {
+        eprintln!(
+            "warning: {} prompts were cut to the model's max_token_len of {} tokens; the longest has {} (raise `max_token_len` in the train config)",
+            summary.prompts_cut, summary.max_token_len, summary.longest_prompt_tokens
+        );
+    }
     let mut out = std::io::stdout().lock();
     if args.json {
         serde_json::to_writer(&mut out, &summary)?;

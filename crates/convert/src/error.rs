@@ -50,6 +50,27 @@ pub enum ConvertError {
         #[source]
         source: quovla_dataset::Error,
     },
+    /// A camera without `resize` has frames of another size than the dataset's first frame
+    /// of that camera fixed.
+    #[error(
+        "{}: episode {episode} (first frame at log time {first_frame_ns} ns): camera {camera} is {}×{}, \
+         but the dataset's first frame of it was {}×{} (one size per camera: set `resize` for it in the config)",
+        path.display(), got.0, got.1, expected.0, expected.1
+    )]
+    CameraSize {
+        /// The log.
+        path: PathBuf,
+        /// The episode's index among the log's episodes.
+        episode: usize,
+        /// Its first frame's log time.
+        first_frame_ns: u64,
+        /// The camera's name.
+        camera: String,
+        /// `(width, height)` the first frame fixed.
+        expected: (u32, u32),
+        /// `(width, height)` of this episode's frames.
+        got: (u32, u32),
+    },
     /// No input gave an episode.
     #[error("no episode with a complete frame in any input; nothing to write (see the config's sync settings)")]
     NoEpisodes,

@@ -126,7 +126,7 @@ impl<'c> Converter<'c> {
         mut on_event: impl FnMut(ConvertEvent<'_>),
     ) -> Result<ConvertSummary, ConvertError> {
         let logs = self.selected(logs);
-        let mut writer = DatasetWriter::create(
+        let mut writer = LazyWriter::new(
             output,
             self.spec.clone(),
             WriteOptions {
@@ -150,9 +150,9 @@ impl<'c> Converter<'c> {
             }
             Ok(())
         })?;
-        if run.episodes == 0 {
+        let Some(writer) = writer.writer.filter(|_| run.episodes > 0) else {
             return Err(ConvertError::NoEpisodes);
-        }
+        };
         run.reports.write(writer.temp_dir())?;
         let dataset = writer.finish()?;
         let chunks = self.build_configured_chunks(&dataset.root, output)?;
@@ -273,7 +273,7 @@ impl Written {
     /// Writes or records one result of `path`'s extraction; true when the log is done.
     fn record(
         &mut self,
-        writer: &mut DatasetWriter,
+        writer: &mut LazyWriter,
         path: &Path,
         extracted: Extracted,
     ) -> Result<bool, ConvertError> {
@@ -281,6 +281,7 @@ impl Written {
             Extracted::Outcome(outcome) => match *outcome {
                 EpisodeOutcome::Kept(episode, report) => {
                     let frames = episode.len() as u64;
+                    let writer = writer.for_episode(&episode)?;
                     let written =
                         writer
                             .write_episode(&dataset_episode(episode))
@@ -313,6 +314,79 @@ impl Written {
                 }
                 Ok(true)
             }
+        }
+    }
+}
+
+/// The dataset writer, created at the first episode when a camera without `resize` takes its
+/// size from that episode's frames; every later episode's frames must have the same size.
+struct LazyWriter {
+    output: PathBuf,
+    spec: DatasetSpec,
+    options: WriteOptions,
+    writer: Option<DatasetWriter>,
+}
+
+impl LazyWriter {
+    /// Creates the writer now when every camera has a size; otherwise checks only that the
+    /// target may be written, so that a refused target fails before any log is read.
+    fn new(output: &Path, spec: DatasetSpec, options: WriteOptions) -> Result<Self, ConvertError> {
+        let writer = if spec.cameras.iter().all(|c| c.width > 0 && c.height > 0) {
+            Some(DatasetWriter::create(output, spec.clone(), options.clone())?)
+        } else {
+            if !options.overwrite && output.symlink_metadata().is_ok() {
+                return Err(quovla_dataset::Error::TargetExists(output.to_path_buf()).into());
+            }
+            None
+        };
+        Ok(LazyWriter {
+            output: output.to_path_buf(),
+            spec,
+            options,
+            writer,
+        })
+    }
+
+    /// The writer for `episode`: its cameras' sizes checked against the spec (the first
+    /// episode fixes those left unsized).
+    fn for_episode(
+        &mut self,
+        episode: &quovla_episodes::Episode,
+    ) -> Result<&mut DatasetWriter, ConvertError> {
+        let first_frame_ns = episode.frame_times_ns.first().copied().unwrap_or(0);
+        for (camera, size) in self.spec.cameras.iter_mut().zip(&episode.image_sizes) {
+            let Some((width, height)) = *size else {
+                continue;
+            };
+            if camera.width == 0 || camera.height == 0 {
+                if camera.video.is_some() && (width % 2 == 1 || height % 2 == 1) {
+                    return Err(ConvertError::Features(format!(
+                        "{}: video camera {}: the first frame is {width}×{height}; video \
+                         (yuv420p) needs even sizes, so set `resize` for this camera",
+                        episode.source.display(),
+                        camera.key
+                    )));
+                }
+                camera.width = width;
+                camera.height = height;
+            } else if (camera.width, camera.height) != (width, height) {
+                return Err(ConvertError::CameraSize {
+                    path: episode.source.clone(),
+                    episode: episode.index_in_source,
+                    first_frame_ns,
+                    camera: camera.key.clone(),
+                    expected: (camera.width, camera.height),
+                    got: (width, height),
+                });
+            }
+        }
+        match &mut self.writer {
+            Some(writer) => Ok(writer),
+            slot => Ok(slot.insert(DatasetWriter::create(
+                &self.output,
+                self.spec.clone(),
+                self.options.clone(),
+            )?)),
         }
     }
 }
@@ -357,5 +431,82 @@ pub fn chunk_target(output: &Path, configured: Option<&Path>) -> PathBuf {
                 .unwrap_or_else(|| "dataset".into());
             parent.join(format!("{name}-chunks"))
         }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use quovla_dataset::{CameraFeature, ImageFormat};
+
+    fn episode(source: &str, index: usize, size: (u32, u32)) -> quovla_episodes::Episode {
+        quovla_episodes::Episode {
+            source: PathBuf::from(source),
+            index_in_source: index,
+            task: "t".into(),
+            frame_times_ns: vec![7_000],
+            timestamps: vec![0.0],
+            state: Vec::new(),
+            action: Vec::new(),
+            state_names: Vec::new(),
+            action_names: Vec::new(),
+            image_keys: vec!["observation.images.cam".into()],
+            images: vec![Vec::new()],
+            image_sizes: vec![Some(size)],
+            start_ns: 0,
+            end_ns: 0,
+        }
+    }
+
+    #[test]
+    fn an_unsized_camera_takes_the_first_episodes_size_and_refuses_another() {
+        let dir = std::env::temp_dir().join(format!("quovla-lazy-writer-{}", std::process::id()));
+        let spec = DatasetSpec {
+            fps: 10,
+            robot_type: None,
+            state: None,
+            action: None,
+            extra: Vec::new(),
+            cameras: vec![CameraFeature::rgb("cam", 0, 0, ImageFormat::Jpeg)],
+        };
+        let mut lazy = LazyWriter::new(&dir.join("ds"), spec, WriteOptions::default()).unwrap();
+        assert!(lazy.writer.is_none());
+        lazy.for_episode(&episode("a.mcap", 0, (80, 60))).unwrap();
+        assert!(lazy.writer.is_some());
+        assert_eq!((lazy.spec.cameras[0].width, lazy.spec.cameras[0].height), (80, 60));
+        lazy.for_episode(&episode("a.mcap", 1, (80, 60))).unwrap();
+        let err = lazy
+            .for_episode(&episode("b.mcap", 2, (64, 48)))
+            .err()
+            .unwrap();
+        let text = err.to_string();
+        assert!(matches!(err, ConvertError::CameraSize { episode: 2, .. }), "{text}");
+        assert!(
+            text.contains("b.mcap") && text.contains("64×48") && text.contains("80×60"),
+            "{text}"
+        );
+        assert!(text.contains("7000 ns"), "{text}");
+        drop(lazy);
+        // Nothing was published: the staging folder went with the writer.
+        assert!(!dir.join("ds").exists());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn an_odd_first_frame_is_refused_for_video() {
+        let dir = std::env::temp_dir().join(format!("quovla-lazy-video-{}", std::process::id()));
+        let spec = DatasetSpec {
+            fps: 10,
+            robot_type: None,
+            state: None,
+            action: None,
+            extra: Vec::new(),
+            cameras: vec![CameraFeature::video("cam", 0, 0, Default::default())],
+        };
+        let mut lazy = LazyWriter::new(&dir.join("ds"), spec, WriteOptions::default()).unwrap();
+        let err = lazy.for_episode(&episode("a.mcap", 0, (81, 60))).err().unwrap();
+        assert!(err.to_string().contains("even"), "{err}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

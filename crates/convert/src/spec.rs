@@ -30,11 +30,16 @@ pub fn spec_from_config(config: &ConvertConfig) -> Result<DatasetSpec, ConvertEr
                 .extra
                 .push(VectorFeature::new(f.key.clone(), f.names.clone())),
             "video" => {
-                let ([height, width, _], Some(v)) = (&f.shape[..], f.video) else {
+                let Some(v) = f.video else {
                     return Err(ConvertError::Features(format!(
-                        "video camera {}: needs `resize` (one frame size per file)",
+                        "video camera {}: no video settings",
                         f.key
                     )));
+                };
+                // Without `resize` the size is the first frame's (0 × 0 until then).
+                let (height, width) = match f.shape[..] {
+                    [height, width, _] => (height, width),
+                    _ => (0, 0),
                 };
                 let codec = match v.codec {
                     quovla_episodes::VideoCodecSpec::Av1 => quovla_video::VideoCodec::Av1,
@@ -46,8 +51,8 @@ pub fn spec_from_config(config: &ConvertConfig) -> Result<DatasetSpec, ConvertEr
                     .unwrap_or(&f.key);
                 spec.cameras.push(CameraFeature::video(
                     name,
-                    *height as u32,
-                    *width as u32,
+                    height as u32,
+                    width as u32,
                     quovla_video::EncodeSettings {
                         codec,
                         crf: v.crf,
@@ -57,11 +62,10 @@ pub fn spec_from_config(config: &ConvertConfig) -> Result<DatasetSpec, ConvertEr
                 ));
             }
             "image" => {
-                let [height, width, channels] = f.shape[..] else {
-                    return Err(ConvertError::Features(format!(
-                        "camera {}: the dataset needs a fixed image size; set `resize` for this camera in the config",
-                        f.key
-                    )));
+                // Without `resize` the size is the first frame's (0 × 0 until then).
+                let (height, width, channels) = match f.shape[..] {
+                    [height, width, channels] => (height, width, channels),
+                    _ => (0, 0, 3),
                 };
                 spec.cameras.push(CameraFeature {
                     key: f.key.clone(),

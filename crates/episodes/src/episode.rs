@@ -33,6 +33,9 @@ pub struct Episode {
     pub image_keys: Vec<String>,
     /// Per camera, per frame: the encoded PNG or JPEG.
     pub images: Vec<Vec<Vec<u8>>>,
+    /// Per camera: `(width, height)` of every one of its frames (the log's first image of
+    /// that camera fixes it; frames of another size are an error or dropped, per policy).
+    pub image_sizes: Vec<Option<(u32, u32)>>,
     /// Start of the stretch of log this episode covers (log time, ns).
     pub start_ns: u64,
     /// End of that stretch: the log time of its last message read (ns).

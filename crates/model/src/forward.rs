@@ -87,10 +87,12 @@ pub fn run(
             .iter()
             .map(|&i| u32::try_from(i).map_err(|_| ModelError::Input(format!("token id {i}"))))
             .collect::<Result<Vec<u32>>>()?;
+        let full_len = mask.iter().filter(|&&m| m != 0).count();
         tokens.push(Tokens {
             ids,
             mask: mask.iter().map(|&m| m != 0).collect(),
             truncated: false,
+            full_len,
         });
     }
     let input = PrefixInput {

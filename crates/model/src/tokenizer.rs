@@ -47,6 +47,8 @@ pub struct Tokens {
     pub mask: Vec<bool>,
     /// Whether the prompt was cut to fit.
     pub truncated: bool,
+    /// Tokens of the whole prompt (BOS included) before any cut.
+    pub full_len: usize,
 }
 
 impl Tokenizer {
@@ -106,7 +108,8 @@ impl Tokenizer {
                 (ids, *pad)
             }
         };
-        let truncated = ids.len() > max_len;
+        let full_len = ids.len();
+        let truncated = full_len > max_len;
         ids.truncate(max_len);
         let mut mask = vec![true; ids.len()];
         mask.resize(max_len, false);
@@ -115,6 +118,7 @@ impl Tokenizer {
             ids,
             mask,
             truncated,
+            full_len,
         })
     }
 }

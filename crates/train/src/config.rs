@@ -370,7 +370,8 @@ impl Default for CheckpointConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ValidationConfig {
-    /// Compute the validation loss every this many steps (default 1000).
+    /// Compute the validation loss every this many steps and at the last step (default
+    /// 1000); 0 turns validation off (a train-on-everything run).
     pub every: u64,
     /// Over at most this many batches of the validation split (default 10).
     pub batches: usize,
@@ -559,7 +560,6 @@ impl TrainConfig {
         }
         at_least("checkpoint.every", self.checkpoint.every, 1)?;
         at_least("checkpoint.keep", self.checkpoint.keep as u64, 1)?;
-        at_least("validation.every", self.validation.every, 1)?;
         at_least("validation.batches", self.validation.batches as u64, 1)?;
         Ok(())
     }

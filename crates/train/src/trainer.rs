@@ -140,6 +140,8 @@ pub struct StepRecord {
     pub time_optimizer_s: f64,
     /// Prompts of this batch cut to the preset's `max_token_len` (should stay 0).
     pub truncated_prompts: usize,
+    /// Tokens of this batch's longest prompt before any cut.
+    pub longest_prompt_tokens: usize,
 }
 
 /// A validation pass's numbers.
@@ -174,8 +176,33 @@ pub enum Event<'a> {
     Step(&'a StepRecord),
     /// A validation pass finished.
     Validation(&'a ValidationRecord),
+    /// This run validates nothing (sent once, before the first step).
+    ValidationOff(ValidationOff),
     /// A checkpoint was written.
     Checkpoint(&'a Path),
+}
+
+/// Why a run has no validation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ValidationOff {
+    /// `[validation] every = 0`.
+    Disabled,
+    /// The chunk dataset's validation split is empty (`quovla chunk --val-fraction 0`, or too
+    /// few episodes to hold one out).
+    NoValidationSplit,
+}
+
+impl std::fmt::Display for ValidationOff {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ValidationOff::Disabled => "validation is off ([validation] every = 0)",
+            ValidationOff::NoValidationSplit => {
+                "the chunk dataset has no validation split, so validation is off \
+                 (chunk with --val-fraction > 0 and at least two episodes to hold some out)"
+            }
+        })
+    }
 }
 
 /// How to run [`train`].
@@ -199,6 +226,14 @@ pub struct TrainSummary {
     pub last: Option<StepRecord>,
     /// The last validation.
     pub validation: Option<ValidationRecord>,
+    /// Why there was none, when validation was off.
+    pub validation_off: Option<ValidationOff>,
+    /// Prompts cut to the model's `max_token_len` over the steps this process ran.
+    pub prompts_cut: u64,
+    /// Tokens of the longest prompt seen, before any cut.
+    pub longest_prompt_tokens: usize,
+    /// The model's `max_token_len`.
+    pub max_token_len: usize,
     /// The last checkpoint folder.
     pub checkpoint: Option<PathBuf>,
     /// Seconds.
@@ -294,11 +329,26 @@ pub fn train(
         parameters: model.params().count(),
     });
 
+    let validation_off = if config.validation.every == 0 {
+        Some(ValidationOff::Disabled)
+    } else if dataset.info().split.validation.is_empty() {
+        Some(ValidationOff::NoValidationSplit)
+    } else {
+        None
+    };
+    if let Some(reason) = validation_off {
+        on_event(Event::ValidationOff(reason));
+    }
+
     let baseline = training_mean_action(&dataset, &shape)?;
     let mut summary = TrainSummary {
         steps: step,
         last: None,
         validation: None,
+        validation_off,
+        prompts_cut: 0,
+        longest_prompt_tokens: 0,
+        max_token_len: model.config().max_token_len,
         checkpoint: None,
         seconds: 0.0,
     };
@@ -340,17 +390,28 @@ pub fn train(
             time_backward_s: (t3 - t2).as_secs_f64(),
             time_optimizer_s: (t4 - t3).as_secs_f64(),
             truncated_prompts: input.prefix.tokens.iter().filter(|t| t.truncated).count(),
+            longest_prompt_tokens: input
+                .prefix
+                .tokens
+                .iter()
+                .map(|t| t.full_len)
+                .max()
+                .unwrap_or(0),
         };
         if step % config.log_every.max(1) == 0 || step == total {
             serde_json::to_writer(&mut metrics_file, &record)
                 .map_err(|e| Error::format(&metrics_path, e.to_string()))?;
             writeln!(metrics_file).map_err(|e| Error::io(&metrics_path, e))?;
         }
+        summary.prompts_cut += record.truncated_prompts as u64;
+        summary.longest_prompt_tokens = summary
+            .longest_prompt_tokens
+            .max(record.longest_prompt_tokens);
         on_event(Event::Step(&record));
         summary.last = Some(record);
         let validate_now =
             (config.validation.every > 0 && step % config.validation.every == 0) || step == total;
-        if validate_now && config.validation.batches > 0 {
+        if validate_now && validation_off.is_none() {
             let v = validate(
                 &model,
                 &dataset,

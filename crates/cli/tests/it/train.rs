@@ -499,3 +499,50 @@ fn a_served_policy_answers_as_it_samples_alone_and_in_batches() {
     assert!(exit.success(), "{exit:?}: {log}");
     assert!(log.contains("shut down; 3 requests (0 errors)"), "{log}");
 }
+
+#[test]
+fn a_run_without_validation_trains_with_one_warning_and_cut_prompts_are_reported_once() {
+    let scratch = TempDir::new("train-noval");
+    let root = scratch.path();
+    let chunked = chunks(root);
+    let frames = root.join("frames");
+    let all_train = root.join("all-train");
+    quovla_ok(&[
+        "chunk",
+        &s(&frames),
+        "--output",
+        &s(&all_train),
+        "--val-fraction",
+        "0",
+    ]);
+    // No validation split: the run trains on everything and says validation is off.
+    let cfg = config(root, &all_train, "nosplit", "");
+    let out = quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.matches("no validation split").count(), 1, "{err}");
+    assert!(root.join("nosplit/checkpoints/step-000004").is_dir(), "{err}");
+
+    // `[validation] every = 0` on a dataset that has a split; prompts cut to 8 tokens are
+    // reported once, with the count and the longest prompt's length.
+    let cfg = config(
+        root,
+        &chunked,
+        "off",
+        "prompt_format = \"plain\"\nmax_token_len = 8\n",
+    );
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(&cfg, text.replace("every = 100", "every = 0")).unwrap();
+    let out = quovla_ok(&["train", "--config", &s(&cfg), "--json"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.matches("validation is off").count(), 1, "{err}");
+    assert_eq!(err.matches("prompts were cut").count(), 1, "{err}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&String::from_utf8_lossy(&out.stdout)).unwrap();
+    assert!(summary["validation"].is_null());
+    assert_eq!(summary["validation_off"], "disabled");
+    // 4 steps of batch 4, every fixture prompt is longer than 8 tokens.
+    assert_eq!(summary["prompts_cut"], 16);
+    let longest = summary["longest_prompt_tokens"].as_u64().unwrap();
+    assert!(longest > 8);
+    assert!(err.contains(&format!("the longest has {longest}")), "{err}");
+}

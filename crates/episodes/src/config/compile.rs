@@ -252,12 +252,8 @@ fn compile_cameras(
                             format!("{w}×{h}: video (4:2:0) needs an even width and height"),
                         ))
                     }
-                    None => {
-                        return Err(invalid(
-                            key("resize"),
-                            "a video camera needs `resize` (one frame size per file)",
-                        ))
-                    }
+                    // The first frame's size, checked to be even when it is known.
+                    None => {}
                 }
                 let codec = c.codec.unwrap_or_default();
                 let (default_crf, max_crf) = match codec {

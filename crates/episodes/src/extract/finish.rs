@@ -309,6 +309,7 @@ impl Run<'_> {
             action_names: plan.action_names.clone(),
             image_keys: plan.cameras.iter().map(|c| c.key.clone()).collect(),
             images: vec![Vec::with_capacity(kept.len()); plan.cameras.len()],
+            image_sizes: self.camera_sizes.clone(),
             start_ns: seg.start_ns,
             end_ns: seg.end_ns,
         };

@@ -326,6 +326,7 @@ fn bidirectional_prefix_matches_siglip_projector_gemma() {
                     .collect(),
                 mask: (0..len).map(|j| j < n).collect(),
                 truncated: false,
+                full_len: n,
             })
             .collect();
         let input = PrefixInput {
