@@ -39,6 +39,11 @@ pub struct ConvertArgs {
     /// No progress bar and no summary.
     #[arg(long)]
     pub quiet: bool,
+    /// The LeRobot layout to write: 3.0 (LeRobot 0.4.x, the default) or 2.1 (LeRobot 0.3.x,
+    /// what openpi's training code reads).
+    #[arg(long = "lerobot-version", value_name = "VERSION", default_value = "3.0",
+          value_parser = crate::export_cmd::parse_version)]
+    pub lerobot_version: quovla_dataset::LeRobotVersion,
 }
 
 /// Arguments of `quovla merge`.
@@ -88,14 +93,23 @@ pub fn run_convert(args: &ConvertArgs) -> anyhow::Result<ExitCode> {
     )?;
     let logs = expand_inputs(&args.inputs)?;
     let bar = progress(converter.selected(&logs).len() as u64, args.quiet);
-    let summary = converter.run(&logs, &args.output, |event| match event {
+    let on_event = |event: ConvertEvent<'_>| match event {
         ConvertEvent::LogDone {
             episodes, frames, ..
         } => {
             bar.inc(1);
             bar.set_message(format!("{episodes} episodes, {frames} frames"));
         }
-    })?;
+    };
+    let summary = quovla_convert::convert_to(
+        &converter,
+        &config,
+        args.lerobot_version,
+        &logs,
+        &args.output,
+        args.overwrite,
+        on_event,
+    )?;
     bar.finish_and_clear();
     if args.quiet {
         return Ok(ExitCode::SUCCESS);

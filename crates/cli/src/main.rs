@@ -12,6 +12,7 @@ use clap::{Parser, Subcommand};
 mod cat;
 mod chunk_cmd;
 mod convert;
+mod export_cmd;
 mod forward_cmd;
 mod inspect;
 mod objective_cmd;
@@ -63,6 +64,8 @@ enum Command {
     /// Join shard datasets (`convert --shard K/N`) into one, byte-identical to a single
     /// conversion of all inputs.
     Merge(convert::MergeArgs),
+    /// Write a LeRobot v3.0 dataset again as LeRobot v2.1 (what openpi's LeRobot reads).
+    Export(export_cmd::Args),
     /// Recompute meta/stats.json exactly and write openpi meta/norm_stats.json.
     Stats(stats_cmd::Args),
     /// Frame dataset to a training-ready chunk dataset (normalized, padded action windows).
@@ -94,6 +97,7 @@ fn main() -> ExitCode {
         } => cat::run(&path, &topics, json, &msg_path),
         Command::Convert(args) => convert::run_convert(&args),
         Command::Merge(args) => convert::run_merge(&args),
+        Command::Export(args) => export_cmd::run(&args),
         Command::Stats(args) => stats_cmd::run(&args),
         Command::Chunk(args) => chunk_cmd::run(&args),
         Command::Validate(args) => validate_cmd::run(&args),

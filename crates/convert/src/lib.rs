@@ -8,7 +8,8 @@
 //! a few episodes per log of the window. The dataset is built beside its target and renamed
 //! into place only when complete; the config's `[chunk]` table then builds the chunk dataset.
 //! Progress reaches the caller as [`ConvertEvent`]s; shards are joined by
-//! [`quovla_dataset::merge`].
+//! [`quovla_dataset::merge`]. [`convert_to`] writes LeRobot v2.1 instead (`--lerobot-version
+//! 2.1`: v3.0 in a staging folder, then [`quovla_dataset::export_v21`]).
 //!
 //! ```no_run
 //! use quovla_convert::{expand_inputs, ConvertOptions, Converter};
@@ -24,10 +25,12 @@
 
 mod error;
 mod inputs;
+mod lerobot_version;
 mod pipeline;
 mod spec;
 
 pub use error::ConvertError;
 pub use inputs::{expand_inputs, Shard};
+pub use lerobot_version::{convert_to, ConvertToError};
 pub use pipeline::{chunk_target, ConvertEvent, ConvertOptions, ConvertSummary, Converter};
 pub use spec::{dataset_episode, spec_from_config};

@@ -51,14 +51,41 @@ pub const DEFAULT_FEATURE_KEYS: [&str; 5] = [
 
 /// Fills a `{chunk_index:03d}` / `{file_index:03d}` template.
 ///
-/// Only the two format specs LeRobot uses are understood; Python's `:03d` pads to at
-/// least three digits, so larger numbers are written in full, as Python would.
+/// Only `{name}` and `{name:0Nd}` of the two names are understood (LeRobot's v3.0 templates
+/// use `:03d`; the v2.1 view of [`crate::v21`] maps `{episode_index:06d}` onto
+/// `{file_index:06d}`); Python's `:0Nd` pads to at least N digits, so larger numbers are
+/// written in full, as Python would.
 pub fn format_path(template: &str, chunk_index: u64, file_index: u64) -> String {
-    template
-        .replace("{chunk_index:03d}", &format!("{chunk_index:03}"))
-        .replace("{file_index:03d}", &format!("{file_index:03}"))
-        .replace("{chunk_index}", &chunk_index.to_string())
-        .replace("{file_index}", &file_index.to_string())
+    let mut out = String::with_capacity(template.len() + 8);
+    let mut rest = template;
+    while let Some(open) = rest.find('{') {
+        out.push_str(&rest[..open]);
+        let after = &rest[open..];
+        let Some(close) = after.find('}') else {
+            break;
+        };
+        let field = &after[1..close];
+        let (name, spec) = field.split_once(':').unwrap_or((field, ""));
+        let value = match name {
+            "chunk_index" => Some(chunk_index),
+            "file_index" => Some(file_index),
+            _ => None,
+        };
+        let width = spec
+            .strip_prefix('0')
+            .and_then(|w| w.strip_suffix('d'))
+            .and_then(|w| w.parse::<usize>().ok())
+            .filter(|w| *w <= 20);
+        match (value, spec.is_empty(), width) {
+            (Some(v), true, _) => out.push_str(&v.to_string()),
+            (Some(v), false, Some(w)) => out.push_str(&format!("{v:0w$}")),
+            // Anything else (another name, another spec) is left as written.
+            _ => out.push_str(&after[..=close]),
+        }
+        rest = &after[close + 1..];
+    }
+    out.push_str(rest);
+    out
 }
 
 /// A video file's path under `template` (`video_path` of info.json).

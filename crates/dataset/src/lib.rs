@@ -11,6 +11,10 @@
 //!   videos/{key}/chunk-NNN/file-NNN.mp4     video cameras: many episodes per file
 //! ```
 //!
+//! [`v21`] writes the older LeRobot v2.1 layout from such a dataset (one Parquet file and
+//! one MP4 per episode, JSON Lines meta; what openpi's pinned LeRobot reads) and reads it
+//! back for `validate`.
+//!
 //! [`DatasetWriter`] builds a dataset in a temporary folder beside the target and renames it
 //! into place when [`DatasetWriter::finish`] succeeds, so a target is never half written;
 //! the same inputs give byte-identical files. [`Dataset`] reads ours and LeRobot's own v3.0
@@ -59,6 +63,7 @@ mod sha256;
 mod spec;
 pub mod stats;
 mod sync_report;
+pub mod v21;
 pub mod validate;
 mod writer;
 
@@ -81,4 +86,5 @@ pub use spec::{
 };
 pub use sync_report::{SyncReportFile, SYNC_REPORT_PATH};
 pub use validate::{validate, Check, DatasetKind, Finding, Report, Severity, ValidateOptions};
+pub use v21::{export_v21, ExportOptions, ExportSummary, LeRobotVersion};
 pub use writer::{DatasetSummary, DatasetWriter, EpisodeIndex};

@@ -207,6 +207,24 @@ impl Dataset {
         })
     }
 
+    /// A dataset from meta already read by another layout's reader (the v2.1 view of
+    /// [`crate::v21`]): the data is then read on demand like a v3.0 dataset's.
+    pub(crate) fn from_parts(
+        root: &Path,
+        info: Info,
+        tasks: Vec<String>,
+        episodes: Vec<EpisodeMeta>,
+        stats: Option<serde_json::Value>,
+    ) -> Dataset {
+        Dataset {
+            root: root.to_path_buf(),
+            info,
+            tasks,
+            episodes,
+            stats,
+        }
+    }
+
     /// The dataset folder.
     pub fn root(&self) -> &Path {
         &self.root

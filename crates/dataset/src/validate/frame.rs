@@ -56,7 +56,17 @@ pub(super) struct FramePlan {
 pub(super) fn validate_frame(root: &Path, options: &ValidateOptions, f: &mut Findings) {
     let info_path = layout::join(root, layout::INFO_PATH);
     match std::fs::read(&info_path).map(|b| serde_json::from_slice::<serde_json::Value>(&b)) {
-        Ok(Ok(v)) => check_info_json(&v, f),
+        Ok(Ok(v)) => {
+            // LeRobot v2.x: its own meta files, then the shared row and video checks.
+            if v["codebase_version"]
+                .as_str()
+                .is_some_and(|c| c.starts_with("v2."))
+            {
+                super::v21::validate_v21(root, &v, options, f);
+                return;
+            }
+            check_info_json(&v, f)
+        }
         Ok(Err(e)) => {
             f.error(
                 Check::Info,
@@ -111,7 +121,7 @@ pub(super) fn validate_frame(root: &Path, options: &ValidateOptions, f: &mut Fin
 }
 
 /// Which columns the row scan reads, and where each goes in the stats accumulator.
-fn frame_plan(info: &Info, acc: Option<&StatsAccumulator>) -> FramePlan {
+pub(super) fn frame_plan(info: &Info, acc: Option<&StatsAccumulator>) -> FramePlan {
     let pos = |k: &str| acc.and_then(|a| a.position(k));
     let mut plan = FramePlan {
         vectors: vec![],

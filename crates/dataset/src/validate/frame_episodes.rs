@@ -62,7 +62,7 @@ fn check_meta_totals(ds: &Dataset, f: &mut Findings) {
 
 /// Each episode: contiguous indices and row ranges, a known task, an existing data file.
 /// Returns the episodes in table order.
-fn check_episode_rows(ds: &Dataset, f: &mut Findings) -> Vec<Span> {
+pub(super) fn check_episode_rows(ds: &Dataset, f: &mut Findings) -> Vec<Span> {
     let info = ds.info();
     let eps = ds.episodes();
     let tasks = ds.tasks();
@@ -169,7 +169,7 @@ fn check_episodes_table_exists(ds: &Dataset, f: &mut Findings) {
 }
 
 /// Data files nobody points to are not read (LeRobot would not read them either).
-fn warn_unreferenced_data_files(ds: &Dataset, f: &mut Findings) {
+pub(super) fn warn_unreferenced_data_files(ds: &Dataset, f: &mut Findings) {
     let referenced: BTreeSet<PathBuf> = ds.data_files().into_iter().collect();
     let data_dir = layout::join(ds.root(), layout::DATA_DIR);
     if let Ok(chunks) = std::fs::read_dir(&data_dir) {

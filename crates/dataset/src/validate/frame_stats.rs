@@ -260,7 +260,7 @@ fn compare_norm_stats(ds: &Dataset, computed: &restats::DatasetStats, f: &mut Fi
 /// The first difference between a stored JSON value and the expected one, as
 /// `path: stored vs expected`; `tolerate(stat, dim, (stored, expected))` forgives a
 /// numeric difference.
-fn first_difference(
+pub(super) fn first_difference(
     got: &serde_json::Value,
     want: &serde_json::Value,
     tolerate: impl Fn(&str, usize, (f64, f64)) -> bool,

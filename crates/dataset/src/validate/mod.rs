@@ -34,12 +34,14 @@ mod frame_stats;
 mod images;
 mod info_json;
 mod row_checks;
+mod v21;
 mod videos;
 
 pub use checks::Check;
 pub use findings::{Finding, Severity};
 pub use frame_stats::{FOREIGN_MOMENT_TOLERANCE, FOREIGN_QUANTILE_TOLERANCE};
 pub use row_checks::TIMESTAMP_TOLERANCE_S;
+pub use v21::V21_STATS_TOLERANCE;
 
 use findings::{At, Findings};
 
@@ -47,7 +49,8 @@ use findings::{At, Findings};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DatasetKind {
-    /// A LeRobot v3.0 frame dataset (`meta/info.json`).
+    /// A LeRobot frame dataset (`meta/info.json`): v3.0, or v2.1 (checked by its own
+    /// meta files, `codebase_version` "v2.1").
     Frame,
     /// A chunk dataset (`meta/chunk_info.json`).
     Chunk,
