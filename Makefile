@@ -10,10 +10,13 @@ SERVE_SOAK ?= 2000
 SIM_VENV ?= .venv-sim
 # LeRobot's PI05 on PyTorch (CPU), the reference of tests/pi05 (tests/pi05/requirements.txt).
 PI05_VENV ?= .venv-pi05
+# LeRobot 0.3.3 (reads LeRobot v2.1) for tests/lerobot21: a small venv that borrows the PI05
+# venv's torch, av, pyarrow… through a .pth file (tests/lerobot21/requirements.txt).
+LEROBOT21_VENV ?= .venv-lerobot21
 PYTHON := $(VENV)/bin/python
 FIXTURES := fixtures
 
-.PHONY: all build test rust-test peer-test pi05-test video-test pi05-venv lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench sim sim-quick sim-test sim-venv
+.PHONY: all build test rust-test peer-test pi05-test video-test pi05-venv lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench sim sim-quick sim-test sim-venv lerobot21-test lerobot21-venv
 OUT ?= out
 QUOVLA := $${CARGO_TARGET_DIR:-target}/release/quovla
 
@@ -59,7 +62,7 @@ serve: build
 	$(QUOVLA) serve --checkpoint $(OUT)/demo-run
 
 ## Everything CI checks: formatting, lints, Rust tests, and the peer tests against Python readers/writers.
-test: lint rust-test peer-test pi05-test video-test sim-test
+test: lint rust-test peer-test pi05-test video-test lerobot21-test sim-test
 
 lint:
 	$(CARGO) fmt --all -- --check
@@ -101,6 +104,22 @@ pi05-test: pi05-venv
 video-test: pi05-venv
 	$(CARGO) test --workspace --no-run
 	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla HF_HUB_OFFLINE=1 $(PI05_VENV)/bin/python -m pytest -q tests/video
+
+## quovla's LeRobot v2.1 output (export/convert --lerobot-version 2.1) loaded by LeRobot 0.3.3,
+## and converted back by LeRobot 0.4.4's v2.1 → v3.0 script in the PI05 venv (tests/lerobot21).
+lerobot21-test: lerobot21-venv
+	$(CARGO) test --workspace --no-run
+	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla HF_HUB_OFFLINE=1 $(LEROBOT21_VENV)/bin/python -m pytest -q tests/lerobot21
+
+lerobot21-venv: $(LEROBOT21_VENV)/.installed
+
+# Its own site-packages first, then the PI05 venv's (torch etc.) through the .pth file.
+$(LEROBOT21_VENV)/.installed: tests/lerobot21/requirements.txt | pi05-venv
+	python3 -m venv $(LEROBOT21_VENV)
+	$(LEROBOT21_VENV)/bin/pip install --quiet --disable-pip-version-check --no-deps -r tests/lerobot21/requirements.txt
+	echo "import site; site.addsitedir('$$($(PI05_VENV)/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')')" \
+		> "$$($(LEROBOT21_VENV)/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/zz-quovla-pi05.pth"
+	touch $@
 
 pi05-venv: $(PI05_VENV)/.installed
 

@@ -139,7 +139,17 @@ fn check_video_frame_counts(ds: &Dataset, f: &mut Findings) {
     let mut files = VideoFiles::new(ds);
     for meta in ds.episodes() {
         for loc in &meta.videos {
-            // Files that do not open were reported by check_videos.
+            let path = files.path(loc);
+            if !path.is_file() {
+                // Reported here: check_videos stops at the first unreadable data file.
+                f.error(
+                    Check::Layout,
+                    At::episode(meta.episode_index).on(&loc.key),
+                    format!("video file {} of this episode is missing", path.display()),
+                );
+                continue;
+            }
+            // Files that do not open are reported by check_videos.
             let Ok(file) = files.open(loc) else { continue };
             if file.frames() as u64 != meta.length {
                 f.error(
