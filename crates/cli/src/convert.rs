@@ -92,6 +92,13 @@ pub fn run_convert(args: &ConvertArgs) -> anyhow::Result<ExitCode> {
         },
     )?;
     let logs = expand_inputs(&args.inputs)?;
+    crate::stale::clean_beside(&args.output);
+    if let Some(chunk) = &config.spec().chunk {
+        crate::stale::clean_beside(&quovla_convert::chunk_target(
+            &args.output,
+            chunk.output.as_deref(),
+        ));
+    }
     let bar = progress(converter.selected(&logs).len() as u64, args.quiet);
     let on_event = |event: ConvertEvent<'_>| match event {
         ConvertEvent::LogDone {
@@ -144,6 +151,7 @@ pub fn run_convert(args: &ConvertArgs) -> anyhow::Result<ExitCode> {
 /// `quovla merge`.
 pub fn run_merge(args: &MergeArgs) -> anyhow::Result<ExitCode> {
     let started = Instant::now();
+    crate::stale::clean_beside(&args.output);
     let summary = quovla_dataset::merge(&args.shards, &args.output, args.overwrite)?;
     if !args.quiet {
         eprintln!(

@@ -97,20 +97,35 @@ fn rate(topic: &TopicInfo) -> String {
     format!("{hz}, {} msgs{gap}", topic.count)
 }
 
-/// `max_age` for a stream whose messages come at `rate_hz`: the default unless one and a
-/// half periods are longer (a slow stream would otherwise be stale at most frames).
-fn stream_max_age(topic: &TopicInfo) -> Option<f64> {
-    let period = 1.0 / topic.rate_hz.filter(|r| *r > 0.0)?;
-    let wanted = 1.5 * period;
-    (wanted > DEFAULT_MAX_AGE_S).then(|| (wanted * 20.0).ceil() / 20.0)
+/// `max_age` for a stream, when the default is too short: one and a half periods of a slow
+/// stream, or its largest gap (a bursty command topic). A frame whose stream is stale is
+/// dropped, and dropped frames leave holes in an episode's timeline.
+fn stream_max_age(topic: &TopicInfo) -> Option<(f64, String)> {
+    let periods = topic
+        .rate_hz
+        .filter(|r| *r > 0.0)
+        .map(|r| (1.5 / r, format!("1.5 periods of this {r:.2} Hz stream")));
+    let gap = topic
+        .max_gap_s
+        .map(|g| (g * 1.05, format!("its largest gap is {g:.3} s")));
+    let (wanted, why) = match (periods, gap) {
+        (Some(p), Some(g)) => {
+            if g.0 > p.0 {
+                g
+            } else {
+                p
+            }
+        }
+        (p, g) => p.or(g)?,
+    };
+    (wanted > DEFAULT_MAX_AGE_S).then(|| ((wanted * 20.0).ceil() / 20.0, why))
 }
 
 fn max_age_line(out: &mut String, topic: &TopicInfo) {
-    if let Some(age) = stream_max_age(topic) {
+    if let Some((age, why)) = stream_max_age(topic) {
         let _ = writeln!(
             out,
-            "max_age = {age:.2}                             # 1.5 periods of this {:.2} Hz stream (the default 0.25 s would find it stale)",
-            topic.rate_hz.unwrap_or(0.0)
+            "max_age = {age:.2}    # {why}: with the default 0.25 s frames would be dropped as stale (lower it to drop them instead)"
         );
     }
 }
@@ -567,4 +582,48 @@ pub fn draft(survey: &Survey, options: &DraftOptions) -> Result<Draft, InitError
         action_dims,
         task: task_said,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn topic(name: &str, rate_hz: Option<f64>, max_gap_s: Option<f64>) -> TopicInfo {
+        TopicInfo {
+            name: name.into(),
+            message_type: "std_msgs/msg/Float64".into(),
+            logs: 1,
+            count: 10,
+            rate_hz,
+            max_gap_s,
+            sample: Sample::None(String::new()),
+        }
+    }
+
+    #[test]
+    fn camera_names_skip_image_words_and_stay_unique() {
+        let mut taken = BTreeSet::new();
+        let a = camera_name("/camera/wrist/image_raw/compressed", &taken);
+        assert_eq!(a, "wrist");
+        taken.insert(a);
+        assert_eq!(camera_name("/left/wrist/image_raw", &taken), "left_wrist");
+        assert_eq!(camera_name("/image_raw", &taken), "camera");
+    }
+
+    #[test]
+    fn slow_and_bursty_streams_get_a_longer_max_age() {
+        assert_eq!(stream_max_age(&topic("/a", Some(50.0), Some(0.03))), None);
+        let (age, why) = stream_max_age(&topic("/a", Some(2.0), Some(0.6))).unwrap_or_default();
+        assert!((age - 0.75).abs() < 1e-9 && why.contains("periods"), "{age} {why}");
+        let (age, why) = stream_max_age(&topic("/a", Some(21.0), Some(0.976))).unwrap_or_default();
+        assert!((age - 1.05).abs() < 1e-9 && why.contains("gap"), "{age} {why}");
+    }
+
+    #[test]
+    fn strings_are_quoted_for_toml() {
+        assert_eq!(quoted("a\"b\\c\n\u{7f}"), "\"a\\\"b\\\\c\\n\\u007F\"");
+        assert!(is_command(&topic("/arm/cmd_vel", None, None)));
+        assert!(is_command(&topic("/leader/joint_states", None, None)));
+        assert!(!is_command(&topic("/joint_states", None, None)));
+    }
 }

@@ -33,17 +33,11 @@ pub enum InitError {
     /// No log was given.
     #[error("no logs given")]
     NoLogs,
-    /// A log could not be opened or read.
-    #[error("{}", path.display())]
-    Log {
-        /// The log.
-        path: PathBuf,
-        /// The reader's error.
-        #[source]
-        source: quovla_logs::LogError,
-    },
-    /// A log is damaged part way.
-    #[error("{}: the log is damaged: {problem}", path.display())]
+    /// A log could not be opened or read (the reader's error names the file).
+    #[error(transparent)]
+    Log(#[from] quovla_logs::LogError),
+    /// A log is damaged part way (the reader's words name the file).
+    #[error("the log is damaged: {problem}")]
     Damaged {
         /// The log.
         path: PathBuf,
@@ -68,13 +62,4 @@ pub enum InitError {
     /// The draft did not parse as a config (a bug in the drafting).
     #[error("the drafted config is not valid (please report this): {0}")]
     Invalid(String),
-}
-
-impl InitError {
-    fn log(path: &std::path::Path, source: quovla_logs::LogError) -> InitError {
-        InitError::Log {
-            path: path.to_path_buf(),
-            source,
-        }
-    }
 }

@@ -103,8 +103,8 @@ pub fn survey(logs: &[PathBuf], msg_path: &[PathBuf]) -> Result<Survey, InitErro
     let mut topics: BTreeMap<String, TopicInfo> = BTreeMap::new();
     let mut metadata: Option<BTreeMap<String, String>> = None;
     for path in logs {
-        let log = quovla_logs::open_with(path, &options).map_err(|e| InitError::log(path, e))?;
-        let summary = quovla_logs::summarize(&log).map_err(|e| InitError::log(path, e))?;
+        let log = quovla_logs::open_with(path, &options)?;
+        let summary = quovla_logs::summarize(&log)?;
         if let Some(error) = &summary.error {
             return Err(InitError::Damaged {
                 path: path.clone(),
@@ -136,7 +136,7 @@ pub fn survey(logs: &[PathBuf], msg_path: &[PathBuf]) -> Result<Survey, InitErro
                 max_gap_s: None,
                 sample: Sample::None("no message read".into()),
             });
-            if entry.message_type != t.message_type {
+            if short_type(&entry.message_type) != short_type(&t.message_type) {
                 return Err(InitError::TypeDiffers {
                     path: path.clone(),
                     topic: t.name.clone(),
@@ -193,9 +193,9 @@ fn first_samples(
     let mut left = wanted.clone();
     let stream = log
         .messages_on(Some(wanted))
-        .map_err(|e| InitError::log(path, e))?;
+        ?;
     for message in stream.take(SAMPLE_SCAN_LIMIT) {
-        let message = message.map_err(|e| InitError::log(path, e))?;
+        let message = message?;
         let topic = &message.channel.topic;
         if !left.remove(topic) {
             continue;

@@ -426,3 +426,55 @@ fn validate_chunk_and_stats_exit_codes() {
         .iter()
         .any(|f| f["severity"] == "error" && f["feature"] == "action"));
 }
+
+#[test]
+fn cameras_without_resize_keep_the_first_frames_size() {
+    let scratch = TempDir::new("convert-nosize");
+    let text = std::fs::read_to_string(repo().join("fixtures/convert.toml")).unwrap();
+    let text = text.replace("resize = { width = 64, height = 64 }\n", "");
+    assert!(!text.contains("resize"), "{text}");
+    let config = scratch.write("nosize.toml", &text);
+    let out = scratch.join("ds");
+    let fixtures = s(&repo().join("fixtures"));
+    assert_ok(&quovla(&[
+        "convert",
+        "--config",
+        &s(&config),
+        "--output",
+        &s(&out),
+        "--quiet",
+        &fixtures,
+    ]));
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("meta/info.json")).unwrap()).unwrap();
+    let shape = |key: &str| info["features"][key]["shape"].clone();
+    // /camera/image_raw is rgb8 80×60, /camera/wrist/compressed JPEG 64×64 (fixtures/README.md).
+    assert_eq!(shape("observation.images.main"), serde_json::json!([60, 80, 3]));
+    assert_eq!(shape("observation.images.wrist"), serde_json::json!([64, 64, 3]));
+    assert_ok(&quovla(&["validate", &s(&out), "--deep"]));
+}
+
+#[test]
+fn a_killed_runs_temporary_folder_is_removed_by_the_next_run() {
+    let scratch = TempDir::new("convert-stale");
+    let out = scratch.join("ds");
+    // A process that is gone: its pid is free once it has been waited for.
+    let mut child = std::process::Command::new("true").spawn().unwrap();
+    let dead = child.id();
+    child.wait().unwrap();
+    let stale = scratch.join(format!(".ds.tmp-{dead}"));
+    std::fs::create_dir_all(stale.join("data/chunk-000")).unwrap();
+    std::fs::write(stale.join("data/chunk-000/file-000.parquet"), b"partial").unwrap();
+    let chunk_stale = scratch.join(format!(".ds-chunks.tmp-{dead}-2"));
+    std::fs::create_dir_all(&chunk_stale).unwrap();
+    let o = convert(&out, &[]);
+    assert_ok(&o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!stale.exists() && err.contains(&s(&stale)), "{err}");
+    assert!(err.contains("which is gone"), "{err}");
+    // `quovla chunk` cleans beside its own target.
+    assert!(chunk_stale.exists());
+    let o = quovla(&["chunk", &s(&out), "--output", &s(&scratch.join("ds-chunks"))]);
+    assert_ok(&o);
+    assert!(!chunk_stale.exists(), "{}", String::from_utf8_lossy(&o.stderr));
+}
