@@ -16,7 +16,7 @@ LEROBOT21_VENV ?= .venv-lerobot21
 PYTHON := $(VENV)/bin/python
 FIXTURES := fixtures
 
-.PHONY: all build test rust-test peer-test pi05-test video-test pi05-venv lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench sim sim-quick sim-test sim-venv lerobot21-test lerobot21-venv
+.PHONY: all build test rust-test peer-test pi05-test video-test report-test report-screenshot pi05-venv lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench sim sim-quick sim-test sim-venv lerobot21-test lerobot21-venv
 OUT ?= out
 QUOVLA := $${CARGO_TARGET_DIR:-target}/release/quovla
 
@@ -62,7 +62,7 @@ serve: build
 	$(QUOVLA) serve --checkpoint $(OUT)/demo-run
 
 ## Everything CI checks: formatting, lints, Rust tests, and the peer tests against Python readers/writers.
-test: lint rust-test peer-test pi05-test video-test lerobot21-test sim-test
+test: lint rust-test peer-test pi05-test video-test lerobot21-test report-test sim-test
 
 lint:
 	$(CARGO) fmt --all -- --check
@@ -104,6 +104,20 @@ pi05-test: pi05-venv
 video-test: pi05-venv
 	$(CARGO) test --workspace --no-run
 	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla HF_HUB_OFFLINE=1 $(PI05_VENV)/bin/python -m pytest -q tests/video
+
+## `quovla report`'s pages (fixtures' frame and chunk datasets, a short run) opened in headless
+## Chromium over the DevTools protocol: no exception or console error, every image loads.
+report-test: venv
+	bash tests/report/install_chromium.sh
+	$(CARGO) test --workspace --no-run
+	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla $(PYTHON) -m pytest -q tests/report
+
+## docs/report-fixtures.png: the fixtures' frame-dataset report as Chromium shows it.
+report-screenshot: venv
+	bash tests/report/install_chromium.sh
+	$(CARGO) test --workspace --no-run
+	QUOVLA_BIN=$${CARGO_TARGET_DIR:-target}/debug/quovla QUOVLA_REPORT_SCREENSHOT=docs/report-fixtures.png \
+		$(PYTHON) -m pytest -q tests/report -k "frames"
 
 ## quovla's LeRobot v2.1 output (export/convert --lerobot-version 2.1) loaded by LeRobot 0.3.3,
 ## and converted back by LeRobot 0.4.4's v2.1 → v3.0 script in the PI05 venv (tests/lerobot21).

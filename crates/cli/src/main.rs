@@ -17,6 +17,7 @@ mod forward_cmd;
 mod inspect;
 mod objective_cmd;
 mod process;
+mod report_cmd;
 mod serve_cmd;
 mod stats_cmd;
 mod timefmt;
@@ -83,6 +84,9 @@ enum Command {
     Sample(train_cmd::SampleArgs),
     /// Serve a checkpoint over openpi's WebSocket policy protocol (openpi_client connects).
     Serve(serve_cmd::ServeArgs),
+    /// One self-contained HTML page (PNGs beside it) about a frame dataset, a chunk dataset
+    /// or a training run: histograms, sync report, sample frames, split, loss curves.
+    Report(report_cmd::Args),
 }
 
 fn main() -> ExitCode {
@@ -106,6 +110,7 @@ fn main() -> ExitCode {
         Command::Train(args) => train_cmd::run_train(&args),
         Command::Sample(args) => train_cmd::run_sample(&args),
         Command::Serve(args) => serve_cmd::run(&args),
+        Command::Report(args) => report_cmd::run(&args),
     };
     match result {
         Ok(code) => code,

@@ -7,6 +7,7 @@ mod common;
 mod cli;
 mod convert;
 mod forward;
+mod report;
 mod init;
 mod report;
 mod train;
