@@ -62,10 +62,11 @@ pub fn convert_to(
     if config.spec().chunk.is_some() {
         return Err(ConvertToError::ChunkTable);
     }
-    let staging = StagedDir::create(output, overwrite).map_err(|source| ConvertToError::Staging {
-        path: output.to_path_buf(),
-        source,
-    })?;
+    let staging =
+        StagedDir::create(output, overwrite).map_err(|source| ConvertToError::Staging {
+            path: output.to_path_buf(),
+            source,
+        })?;
     let v30 = staging.path().join("v3.0");
     let mut summary = converter.run(logs, &v30, on_event)?;
     export_v21(

@@ -57,19 +57,18 @@ pub(crate) fn episode_stats(
                 };
                 let mut s = ImageStats::default();
                 for i in stats::sample_indices(cam.frames.len()) {
-                    let (rgb, w, h) = stats::decode_rgb(&cam.frames[i]).map_err(|message| {
-                        Error::Image {
+                    let (rgb, w, h) =
+                        stats::decode_rgb(&cam.frames[i]).map_err(|message| Error::Image {
                             episode: ep.episode_index,
                             camera: key.to_string(),
                             frame: i,
                             message,
-                        }
-                    })?;
+                        })?;
                     s.add_frame(&rgb, w, h);
                 }
                 image_json(&s)
             }
-            ("timestamp", _) => float_json(&ep.timestamps, 1).map_err(|e| bad(e))?,
+            ("timestamp", _) => float_json(&ep.timestamps, 1).map_err(bad)?,
             ("frame_index", _) => Some(int_json(&ep.frame_index)),
             ("index", _) => Some(int_json(&ep.index)),
             ("task_index", _) => Some(int_json(&ep.task_index)),

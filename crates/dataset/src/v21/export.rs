@@ -126,7 +126,10 @@ pub fn export_v21(source: &Path, output: &Path, options: &ExportOptions) -> Resu
         stats: Vec::new(),
     };
     let write = |rel: &str, bytes: &[u8]| -> Result<()> {
-        Ok(quovla_atomic::write_synced(&layout::join(&tmp, rel), bytes)?)
+        Ok(quovla_atomic::write_synced(
+            &layout::join(&tmp, rel),
+            bytes,
+        )?)
     };
     let meta_dir = layout::join(&tmp, "meta");
     std::fs::create_dir_all(&meta_dir).map_err(|e| Error::io(&meta_dir, e))?;
@@ -258,7 +261,9 @@ fn split_data(ds: &Dataset, tmp: &Path, features: &Features, chunks_size: u64) -
                         let slot = c.slot;
                         c.finish(&metas[slot])?;
                     }
-                    let meta = metas.get(next_slot).filter(|m| m.episode_index as i64 == ep);
+                    let meta = metas
+                        .get(next_slot)
+                        .filter(|m| m.episode_index as i64 == ep);
                     let Some(meta) = meta else {
                         return Err(Error::format(
                             &path,
@@ -284,9 +289,12 @@ fn split_data(ds: &Dataset, tmp: &Path, features: &Features, chunks_size: u64) -
                         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
                     }
                     let f = File::create(&out).map_err(|e| Error::io(&out, e))?;
-                    let writer =
-                        ArrowWriter::try_new(BufWriter::new(f), target.clone(), Some(props.clone()))
-                            .map_err(|e| Error::parquet(&out, e))?;
+                    let writer = ArrowWriter::try_new(
+                        BufWriter::new(f),
+                        target.clone(),
+                        Some(props.clone()),
+                    )
+                    .map_err(|e| Error::parquet(&out, e))?;
                     current = Some(EpisodeFile {
                         slot: next_slot,
                         path: out,
@@ -356,19 +364,24 @@ fn v21_batch(
         .columns()
         .iter()
         .zip(target.fields())
-        .map(|(c, f)| -> std::result::Result<ArrayRef, arrow_schema::ArrowError> {
-            match (c.as_any().downcast_ref::<FixedSizeListArray>(), f.data_type()) {
-                (Some(list), DataType::FixedSizeList(child, n)) => {
-                    Ok(Arc::new(FixedSizeListArray::try_new(
-                        child.clone(),
-                        *n,
-                        list.values().clone(),
-                        list.nulls().cloned(),
-                    )?))
+        .map(
+            |(c, f)| -> std::result::Result<ArrayRef, arrow_schema::ArrowError> {
+                match (
+                    c.as_any().downcast_ref::<FixedSizeListArray>(),
+                    f.data_type(),
+                ) {
+                    (Some(list), DataType::FixedSizeList(child, n)) => {
+                        Ok(Arc::new(FixedSizeListArray::try_new(
+                            child.clone(),
+                            *n,
+                            list.values().clone(),
+                            list.nulls().cloned(),
+                        )?))
+                    }
+                    _ => Ok(c.clone()),
                 }
-                _ => Ok(c.clone()),
-            }
-        })
+            },
+        )
         .collect::<std::result::Result<_, _>>()?;
     RecordBatch::try_new(target.clone(), columns)
 }

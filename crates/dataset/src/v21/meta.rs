@@ -256,9 +256,7 @@ impl MetaV21 {
             features: info.features.clone(),
             extra: Default::default(),
         };
-        Ok(Dataset::from_parts(
-            root, view_info, tasks, episodes, None,
-        ))
+        Ok(Dataset::from_parts(root, view_info, tasks, episodes, None))
     }
 
     /// Task strings indexed by `task_index` (every index 0..T exactly once).
@@ -309,9 +307,8 @@ fn read_jsonl<T: serde::de::DeserializeOwned>(root: &Path, rel: &str) -> Result<
         if line.iter().all(u8::is_ascii_whitespace) {
             continue;
         }
-        let v = serde_json::from_slice(line).map_err(|cause| {
-            Error::format(&path, format!("line {}: {cause}", i + 1))
-        })?;
+        let v = serde_json::from_slice(line)
+            .map_err(|cause| Error::format(&path, format!("line {}: {cause}", i + 1)))?;
         out.push(v);
     }
     Ok(out)

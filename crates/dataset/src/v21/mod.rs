@@ -80,3 +80,6 @@ impl std::fmt::Display for LeRobotVersion {
         })
     }
 }
+
+#[cfg(test)]
+mod tests;

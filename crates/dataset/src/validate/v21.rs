@@ -29,7 +29,11 @@ pub(super) fn validate_v21(root: &Path, info: &Value, options: &ValidateOptions,
     let meta = match MetaV21::read(root) {
         Ok(m) => m,
         Err(e) => {
-            f.error(Check::Layout, At::DATASET, format!("cannot read the v2.1 meta files: {e}"));
+            f.error(
+                Check::Layout,
+                At::DATASET,
+                format!("cannot read the v2.1 meta files: {e}"),
+            );
             return;
         }
     };
@@ -55,7 +59,11 @@ pub(super) fn validate_v21(root: &Path, info: &Value, options: &ValidateOptions,
 /// The keys LeRobot 0.3.x's `LeRobotDatasetMetadata` reads, with their types.
 fn check_info_keys(v: &Value, f: &mut Findings) {
     let Some(obj) = v.as_object() else {
-        f.error(Check::Info, At::DATASET, "info.json is not an object".into());
+        f.error(
+            Check::Info,
+            At::DATASET,
+            "info.json is not an object".into(),
+        );
         return;
     };
     let mut need = |key: &str, ok: &dyn Fn(&Value) -> bool, what: &str| match obj.get(key) {
@@ -74,7 +82,11 @@ fn check_info_keys(v: &Value, f: &mut Findings) {
         &|x| x.as_str() == Some(v21::CODEBASE_VERSION),
         "\"v2.1\" (v2.0 datasets keep stats.json instead of episodes_stats.jsonl)",
     );
-    need("robot_type", &|x| x.is_null() || x.is_string(), "a string or null");
+    need(
+        "robot_type",
+        &|x| x.is_null() || x.is_string(),
+        "a string or null",
+    );
     for key in [
         "total_episodes",
         "total_frames",
@@ -109,12 +121,36 @@ fn check_totals(meta: &MetaV21, f: &mut Findings) {
     let info = &meta.info;
     let n = meta.episodes.len() as u64;
     let frames: u64 = meta.episodes.iter().map(|e| e.length).sum();
-    let videos = info.features.iter().filter(|(_, x)| x.dtype == "video").count() as u64;
+    let videos = info
+        .features
+        .iter()
+        .filter(|(_, x)| x.dtype == "video")
+        .count() as u64;
     let checks = [
-        ("total_episodes", info.total_episodes, n, "meta/episodes.jsonl has"),
-        ("total_frames", info.total_frames, frames, "the episodes' lengths add up to"),
-        ("total_tasks", info.total_tasks, meta.tasks.len() as u64, "meta/tasks.jsonl has"),
-        ("total_videos", info.total_videos, n * videos, "episodes × video features is"),
+        (
+            "total_episodes",
+            info.total_episodes,
+            n,
+            "meta/episodes.jsonl has",
+        ),
+        (
+            "total_frames",
+            info.total_frames,
+            frames,
+            "the episodes' lengths add up to",
+        ),
+        (
+            "total_tasks",
+            info.total_tasks,
+            meta.tasks.len() as u64,
+            "meta/tasks.jsonl has",
+        ),
+        (
+            "total_videos",
+            info.total_videos,
+            n * videos,
+            "episodes × video features is",
+        ),
         (
             "total_chunks",
             info.total_chunks,
@@ -201,10 +237,18 @@ fn check_episode_stats(ds: &Dataset, meta: &MetaV21, f: &mut Findings) {
             }
         };
         let at = At::episode(ep.episode_index);
-        let Some(m) = ds.episodes().iter().find(|m| m.episode_index == ep.episode_index) else {
+        let Some(m) = ds
+            .episodes()
+            .iter()
+            .find(|m| m.episode_index == ep.episode_index)
+        else {
             continue;
         };
-        let Some(stored) = meta.stats.iter().find(|s| s.episode_index == ep.episode_index) else {
+        let Some(stored) = meta
+            .stats
+            .iter()
+            .find(|s| s.episode_index == ep.episode_index)
+        else {
             f.error(
                 Check::Stats,
                 at,
