@@ -456,7 +456,9 @@ mod tests {
 
     /// The pid of a process that has exited.
     fn dead_pid() -> u32 {
-        let mut child = std::process::Command::new("true").spawn().expect("spawn true");
+        let mut child = std::process::Command::new("true")
+            .spawn()
+            .expect("spawn true");
         let pid = child.id();
         child.wait().expect("wait");
         pid
@@ -496,7 +498,9 @@ mod tests {
         // The whole folder: the other target's temporary goes too.
         let done = clean_stale_in(&dir).expect("clean dir");
         assert_eq!(done.len(), 1, "{done:?}");
-        assert!(clean_stale_in(&dir.join("missing")).expect("missing").is_empty());
+        assert!(clean_stale_in(&dir.join("missing"))
+            .expect("missing")
+            .is_empty());
         let _ = std::fs::remove_dir_all(&dir);
     }
 
@@ -509,10 +513,11 @@ mod tests {
         std::fs::create_dir_all(dir.join(format!(".ds.tmp-{dead}"))).expect("new");
         let done = clean_stale(&dir.join("ds")).expect("clean");
         assert_eq!(done.len(), 2, "{done:?}");
-        assert!(matches!(&done[0], StaleTemp::Restored { target, .. } if *target == dir.join("ds")));
+        assert!(
+            matches!(&done[0], StaleTemp::Restored { target, .. } if *target == dir.join("ds"))
+        );
         assert!(dir.join("ds/meta").is_dir());
         assert_eq!(entries(&dir), vec!["ds".to_string()]);
         let _ = std::fs::remove_dir_all(&dir);
     }
-
 }

@@ -91,7 +91,11 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
     // One pool of worker threads, not two spinning against each other (bench/README.md).
     crate::process::share_one_pool();
     let config = TrainConfig::load(&args.config)?;
-    crate::stale::clean_inside(&config.output.join(quovla_train::checkpoint::CHECKPOINTS_DIR));
+    crate::stale::clean_inside(
+        &config
+            .output
+            .join(quovla_train::checkpoint::CHECKPOINTS_DIR),
+    );
     let options = TrainOptions {
         resume: args.resume,
         stop_at: args.stop_at,

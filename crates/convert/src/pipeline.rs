@@ -332,7 +332,11 @@ impl LazyWriter {
     /// target may be written, so that a refused target fails before any log is read.
     fn new(output: &Path, spec: DatasetSpec, options: WriteOptions) -> Result<Self, ConvertError> {
         let writer = if spec.cameras.iter().all(|c| c.width > 0 && c.height > 0) {
-            Some(DatasetWriter::create(output, spec.clone(), options.clone())?)
+            Some(DatasetWriter::create(
+                output,
+                spec.clone(),
+                options.clone(),
+            )?)
         } else {
             if !options.overwrite && output.symlink_metadata().is_ok() {
                 return Err(quovla_dataset::Error::TargetExists(output.to_path_buf()).into());
@@ -474,14 +478,20 @@ mod tests {
         assert!(lazy.writer.is_none());
         lazy.for_episode(&episode("a.mcap", 0, (80, 60))).unwrap();
         assert!(lazy.writer.is_some());
-        assert_eq!((lazy.spec.cameras[0].width, lazy.spec.cameras[0].height), (80, 60));
+        assert_eq!(
+            (lazy.spec.cameras[0].width, lazy.spec.cameras[0].height),
+            (80, 60)
+        );
         lazy.for_episode(&episode("a.mcap", 1, (80, 60))).unwrap();
         let err = lazy
             .for_episode(&episode("b.mcap", 2, (64, 48)))
             .err()
             .unwrap();
         let text = err.to_string();
-        assert!(matches!(err, ConvertError::CameraSize { episode: 2, .. }), "{text}");
+        assert!(
+            matches!(err, ConvertError::CameraSize { episode: 2, .. }),
+            "{text}"
+        );
         assert!(
             text.contains("b.mcap") && text.contains("64×48") && text.contains("80×60"),
             "{text}"
@@ -505,7 +515,10 @@ mod tests {
             cameras: vec![CameraFeature::video("cam", 0, 0, Default::default())],
         };
         let mut lazy = LazyWriter::new(&dir.join("ds"), spec, WriteOptions::default()).unwrap();
-        let err = lazy.for_episode(&episode("a.mcap", 0, (81, 60))).err().unwrap();
+        let err = lazy
+            .for_episode(&episode("a.mcap", 0, (81, 60)))
+            .err()
+            .unwrap();
         assert!(err.to_string().contains("even"), "{err}");
         let _ = std::fs::remove_dir_all(&dir);
     }

@@ -50,8 +50,7 @@ const COMMAND_WORDS: &[&str] = &[
 
 /// Words in a topic name that mark a robot state when there is no `JointState`.
 const STATE_WORDS: &[&str] = &[
-    "pose", "state", "states", "odom", "odometry", "joint", "joints", "position", "ee",
-    "follower",
+    "pose", "state", "states", "odom", "odometry", "joint", "joints", "position", "ee", "follower",
 ];
 
 /// Words in a string topic's name that mark the task prompt.
@@ -133,7 +132,16 @@ fn max_age_line(out: &mut String, topic: &TopicInfo) {
 /// A camera's feature name from its topic: the last word that is not an image word.
 fn camera_name(topic: &str, taken: &BTreeSet<String>) -> String {
     const IMAGE_WORDS: &[&str] = &[
-        "image", "images", "raw", "compressed", "color", "rect", "mono", "rgb", "jpeg", "png",
+        "image",
+        "images",
+        "raw",
+        "compressed",
+        "color",
+        "rect",
+        "mono",
+        "rgb",
+        "jpeg",
+        "png",
         "image_raw",
     ];
     let ws = words(topic);
@@ -486,7 +494,9 @@ pub fn draft(survey: &Survey, options: &DraftOptions) -> Result<Draft, InitError
             match slowest {
                 Some(r) => (
                     (r.round() as u32).clamp(1, 30),
-                    format!("no camera; the slowest state/action stream runs at {r:.2} Hz (at most 30)"),
+                    format!(
+                        "no camera; the slowest state/action stream runs at {r:.2} Hz (at most 30)"
+                    ),
                 ),
                 None => (10, "no rates known; LeRobot's LIBERO fps".to_string()),
             }
@@ -518,10 +528,15 @@ pub fn draft(survey: &Survey, options: &DraftOptions) -> Result<Draft, InitError
     );
     out.push_str(&task);
     if camera_topics.is_empty() {
-        out.push_str("\n# No camera: no sensor_msgs/Image or CompressedImage topic in every log.\n");
+        out.push_str(
+            "\n# No camera: no sensor_msgs/Image or CompressedImage topic in every log.\n",
+        );
     }
     out.push_str(&cameras);
-    let _ = writeln!(out, "\n# observation.state: the parts concatenated in order.");
+    let _ = writeln!(
+        out,
+        "\n# observation.state: the parts concatenated in order."
+    );
     out.push_str(&state_comments);
     render_parts(&mut out, "state", &state_parts);
     let action_dims = if action_parts.is_empty() {
@@ -614,9 +629,15 @@ mod tests {
     fn slow_and_bursty_streams_get_a_longer_max_age() {
         assert_eq!(stream_max_age(&topic("/a", Some(50.0), Some(0.03))), None);
         let (age, why) = stream_max_age(&topic("/a", Some(2.0), Some(0.6))).unwrap_or_default();
-        assert!((age - 0.75).abs() < 1e-9 && why.contains("periods"), "{age} {why}");
+        assert!(
+            (age - 0.75).abs() < 1e-9 && why.contains("periods"),
+            "{age} {why}"
+        );
         let (age, why) = stream_max_age(&topic("/a", Some(21.0), Some(0.976))).unwrap_or_default();
-        assert!((age - 1.05).abs() < 1e-9 && why.contains("gap"), "{age} {why}");
+        assert!(
+            (age - 1.05).abs() < 1e-9 && why.contains("gap"),
+            "{age} {why}"
+        );
     }
 
     #[test]

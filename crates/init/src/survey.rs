@@ -2,7 +2,7 @@
 //! gap (as `quovla inspect` reports them), and a sample taken from its first message.
 
 use std::collections::{BTreeMap, HashSet};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use quovla_logs::{Decoder, OpenOptions, Value};
 
@@ -153,7 +153,7 @@ pub fn survey(logs: &[PathBuf], msg_path: &[PathBuf]) -> Result<Survey, InitErro
             }
         }
         if !unsampled.is_empty() {
-            for (topic, sample) in first_samples(&log, path, &unsampled, msg_path)? {
+            for (topic, sample) in first_samples(&log, &unsampled, msg_path)? {
                 if let Some(entry) = topics.get_mut(&topic) {
                     entry.sample = sample;
                 }
@@ -184,16 +184,13 @@ fn max_opt(a: Option<f64>, b: Option<f64>) -> Option<f64> {
 /// The first message of each of `wanted` in `log`, as samples.
 fn first_samples(
     log: &quovla_logs::Log,
-    path: &Path,
     wanted: &HashSet<String>,
     msg_path: &[PathBuf],
 ) -> Result<Vec<(String, Sample)>, InitError> {
     let mut decoder = Decoder::with_msg_path(msg_path.to_vec());
     let mut found = Vec::new();
     let mut left = wanted.clone();
-    let stream = log
-        .messages_on(Some(wanted))
-        ?;
+    let stream = log.messages_on(Some(wanted))?;
     for message in stream.take(SAMPLE_SCAN_LIMIT) {
         let message = message?;
         let topic = &message.channel.topic;
@@ -315,8 +312,10 @@ fn numeric_leaves(
         return;
     };
     for (name, field) in message.fields() {
-        if matches!(name, "header" | "stamp" | "seq" | "frame_id" | "child_frame_id")
-            || name.contains("covariance")
+        if matches!(
+            name,
+            "header" | "stamp" | "seq" | "frame_id" | "child_frame_id"
+        ) || name.contains("covariance")
         {
             continue;
         }

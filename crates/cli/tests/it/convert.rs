@@ -449,8 +449,14 @@ fn cameras_without_resize_keep_the_first_frames_size() {
         serde_json::from_slice(&std::fs::read(out.join("meta/info.json")).unwrap()).unwrap();
     let shape = |key: &str| info["features"][key]["shape"].clone();
     // /camera/image_raw is rgb8 80×60, /camera/wrist/compressed JPEG 64×64 (fixtures/README.md).
-    assert_eq!(shape("observation.images.main"), serde_json::json!([60, 80, 3]));
-    assert_eq!(shape("observation.images.wrist"), serde_json::json!([64, 64, 3]));
+    assert_eq!(
+        shape("observation.images.main"),
+        serde_json::json!([60, 80, 3])
+    );
+    assert_eq!(
+        shape("observation.images.wrist"),
+        serde_json::json!([64, 64, 3])
+    );
     assert_ok(&quovla(&["validate", &s(&out), "--deep"]));
 }
 
@@ -474,7 +480,16 @@ fn a_killed_runs_temporary_folder_is_removed_by_the_next_run() {
     assert!(err.contains("which is gone"), "{err}");
     // `quovla chunk` cleans beside its own target.
     assert!(chunk_stale.exists());
-    let o = quovla(&["chunk", &s(&out), "--output", &s(&scratch.join("ds-chunks"))]);
+    let o = quovla(&[
+        "chunk",
+        &s(&out),
+        "--output",
+        &s(&scratch.join("ds-chunks")),
+    ]);
     assert_ok(&o);
-    assert!(!chunk_stale.exists(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        !chunk_stale.exists(),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 }

@@ -44,7 +44,10 @@ fn init_convert_validate(scratch: &TempDir, tag: &str, logs: &[&Path]) -> std::p
     args.extend(logs.iter().map(|p| s(p)));
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     assert_ok(
-        &format!("convert {tag} with\n{}", std::fs::read_to_string(&config).unwrap()),
+        &format!(
+            "convert {tag} with\n{}",
+            std::fs::read_to_string(&config).unwrap()
+        ),
         &quovla(&args),
     );
     let o = quovla(&["validate", &s(&out), "--deep"]);
@@ -167,7 +170,10 @@ fn init_refuses_damaged_logs_and_keeps_an_existing_config() {
     }
     // Without its footer the file is read linearly: every message is still there.
     let path = scratch.write("no-footer.mcap", &log[..log.len() - 20]);
-    assert_ok("init of a log without its footer", &quovla(&["init", &s(&path)]));
+    assert_ok(
+        "init of a log without its footer",
+        &quovla(&["init", &s(&path)]),
+    );
     let existing = scratch.write("convert.toml", "# mine\n");
     let fixture = s(&repo().join("fixtures/mcap/episode_000.mcap"));
     let o = quovla(&["init", &fixture, "--output", &s(&existing)]);
@@ -178,7 +184,9 @@ fn init_refuses_damaged_logs_and_keeps_an_existing_config() {
         "init --overwrite",
         &quovla(&["init", &fixture, "--output", &s(&existing), "--overwrite"]),
     );
-    assert!(std::fs::read_to_string(&existing).unwrap().contains("[[cameras]]"));
+    assert!(std::fs::read_to_string(&existing)
+        .unwrap()
+        .contains("[[cameras]]"));
     let o = quovla(&["init", &fixture, "--resize", "224"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--resize"));

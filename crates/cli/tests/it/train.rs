@@ -520,7 +520,10 @@ fn a_run_without_validation_trains_with_one_warning_and_cut_prompts_are_reported
     let out = quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(err.matches("no validation split").count(), 1, "{err}");
-    assert!(root.join("nosplit/checkpoints/step-000004").is_dir(), "{err}");
+    assert!(
+        root.join("nosplit/checkpoints/step-000004").is_dir(),
+        "{err}"
+    );
 
     // `[validation] every = 0` on a dataset that has a split; prompts cut to 8 tokens are
     // reported once, with the count and the longest prompt's length.
