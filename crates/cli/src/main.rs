@@ -14,11 +14,13 @@ mod chunk_cmd;
 mod convert;
 mod export_cmd;
 mod forward_cmd;
+mod init_cmd;
 mod inspect;
 mod objective_cmd;
 mod process;
 mod report_cmd;
 mod serve_cmd;
+mod stale;
 mod stats_cmd;
 mod timefmt;
 mod train_cmd;
@@ -59,6 +61,9 @@ enum Command {
         #[arg(long = "msg-path", value_name = "DIR")]
         msg_path: Vec<PathBuf>,
     },
+    /// Draft a commented convert config from logs: cameras, state, action, task and fps
+    /// chosen from their topics, types and first messages.
+    Init(init_cmd::Args),
     /// Convert logs into a LeRobot v3.0 frame dataset (time-synced at a fixed fps, one episode
     /// per log by default), with exact stats and a sync report.
     Convert(convert::ConvertArgs),
@@ -99,6 +104,7 @@ fn main() -> ExitCode {
             json,
             msg_path,
         } => cat::run(&path, &topics, json, &msg_path),
+        Command::Init(args) => init_cmd::run(&args),
         Command::Convert(args) => convert::run_convert(&args),
         Command::Merge(args) => convert::run_merge(&args),
         Command::Export(args) => export_cmd::run(&args),

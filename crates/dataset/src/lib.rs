@@ -85,6 +85,6 @@ pub use spec::{
     IMAGE_KEY_PREFIX, STATE_KEY,
 };
 pub use sync_report::{SyncReportFile, SYNC_REPORT_PATH};
-pub use validate::{validate, Check, DatasetKind, Finding, Report, Severity, ValidateOptions};
 pub use v21::{export_v21, ExportOptions, ExportSummary, LeRobotVersion};
+pub use validate::{validate, Check, DatasetKind, Finding, Report, Severity, ValidateOptions};
 pub use writer::{DatasetSummary, DatasetWriter, EpisodeIndex};
