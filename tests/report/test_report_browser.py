@@ -123,7 +123,7 @@ def test_reports_render_in_chromium_with_every_image(browser, made, tmp_path, ki
             shot = REPO / shot
     elif kind == "frames":
         shot = tmp_path / "shot.png"
-    result = check_page(browser, html, len(pngs), screenshot=shot, screenshot_height=2600)
+    result = check_page(browser, html, len(pngs), screenshot=shot)
     assert result.info["sections"] >= sections, result.info
     if shot is not None:
         size = shot.stat().st_size

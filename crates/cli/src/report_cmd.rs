@@ -30,6 +30,9 @@ pub fn run(args: &Args) -> anyhow::Result<ExitCode> {
         .output
         .clone()
         .unwrap_or_else(|| quovla_report::default_output(&args.path));
+    // What a killed earlier report left beside the page and its PNG folder.
+    crate::stale::clean_beside(&output);
+    crate::stale::clean_beside(&quovla_report::files_dir(&output));
     let written = quovla_report::write(&report, &output)
         .with_context(|| format!("writing {}", output.display()))?;
     let mut out = std::io::stdout().lock();
