@@ -2,7 +2,7 @@
 //! action windows, the norm stats, and per-dim histograms of the normalized state and
 //! actions (real dims, action steps inside the episode only).
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use quovla_dataset::{ChunkDataset, Split};
@@ -97,6 +97,16 @@ pub(crate) fn report(root: &Path) -> Result<Report> {
         }
     }
 
+    let pick = crate::frames::Pick {
+        cameras: info.cameras.clone(),
+        episodes: crate::frames::spread({
+            let mut all: Vec<u64> = info.split.train.clone();
+            all.extend(&info.split.validation);
+            all.sort_unstable();
+            all
+        }),
+    };
+    let mut sample = sample_frames(&ds, &pick)?;
     let mut sections = vec![overview(&ds)];
     sections.push(split_section(&ds, &scans, &mut flags)?);
     sections.push(pad_section(horizon, &scans, &mut flags)?);
@@ -146,12 +156,69 @@ pub(crate) fn report(root: &Path) -> Result<Report> {
         &actions_h,
         &mut flags,
     )?);
+    sections.push(crate::frames::section(
+        &pick,
+        "frames",
+        "Sample frames",
+        &mut flags,
+        |e| {
+            sample.remove(&e).ok_or_else(|| {
+                ReportError::Dataset(quovla_dataset::Error::Spec(format!(
+                    "episode {e} has no rows"
+                )))
+            })
+        },
+    )?);
     Ok(Report {
         subject: Subject::ChunkDataset,
         source: root.to_path_buf(),
         flags,
         sections,
     })
+}
+
+/// The camera frames of the picked episodes, in one pass over each split with images (the rows
+/// of other episodes are dropped as they are read).
+fn sample_frames(
+    ds: &ChunkDataset,
+    pick: &crate::frames::Pick,
+) -> Result<BTreeMap<u64, crate::frames::EpisodeFrames>> {
+    let mut out: BTreeMap<u64, crate::frames::EpisodeFrames> = BTreeMap::new();
+    if pick.cameras.is_empty() {
+        return Ok(out);
+    }
+    for split in [Split::Train, Split::Validation] {
+        if !pick
+            .episodes
+            .iter()
+            .any(|e| ds.info().split.episodes(split).contains(e))
+        {
+            continue;
+        }
+        for rows in ds.read_rows(split, true) {
+            let rows = rows.map_err(ReportError::Dataset)?;
+            for r in 0..rows.len() {
+                let Ok(e) = u64::try_from(rows.episode_index[r]) else {
+                    continue;
+                };
+                if !pick.episodes.contains(&e) {
+                    continue;
+                }
+                let ep = out.entry(e).or_default();
+                ep.frame_index
+                    .push(rows.frame_index.get(r).copied().unwrap_or(0));
+                for (cam, frames) in pick.cameras.iter().zip(&rows.images) {
+                    if let Some(bytes) = frames.get(r) {
+                        ep.cameras
+                            .entry(cam.clone())
+                            .or_default()
+                            .push(crate::frames::Frame::Encoded(bytes.to_vec()));
+                    }
+                }
+            }
+        }
+    }
+    Ok(out)
 }
 
 fn overview(ds: &ChunkDataset) -> Section {

@@ -21,7 +21,7 @@ const LABEL_W: u32 = 130;
 /// A stored frame.
 #[derive(Debug, Clone)]
 pub(crate) enum Frame {
-    /// PNG/JPEG bytes (an image feature).
+    /// PNG/JPEG bytes (an image feature), or a video frame unit (a chunk dataset's camera).
     Encoded(Vec<u8>),
     /// Packed RGB8 (a decoded video frame).
     Rgb {
@@ -77,7 +77,12 @@ fn positions(len: usize) -> Vec<usize> {
 
 fn to_rgb(frame: &Frame) -> std::result::Result<RgbImage, String> {
     match frame {
-        Frame::Encoded(bytes) => quovla_image::decode_encoded(bytes).map_err(|e| e.to_string()),
+        // PNG, JPEG, or a chunk dataset's video frame unit.
+        Frame::Encoded(bytes) => {
+            let (rgb, w, h) = quovla_dataset::stats::decode_rgb(bytes)?;
+            RgbImage::from_raw(w as u32, h as u32, rgb)
+                .ok_or_else(|| format!("a {w}×{h} frame of the wrong size"))
+        }
         Frame::Rgb { rgb, width, height } => RgbImage::from_raw(*width, *height, rgb.clone())
             .ok_or_else(|| format!("a {width}×{height} frame with {} bytes", rgb.len())),
     }

@@ -377,6 +377,20 @@ fn a_chunk_dataset_report_shows_split_padding_and_normalized_dims() {
     assert!((-1.2..-0.9).contains(&min), "{min}");
     assert!(r.section("norm-stats").unwrap().tables().count() == 2);
     assert!(flags_text(&r).contains("state dim 2 (gripper)"));
+    // Sample frames from the chunk rows: the PNG camera and the video camera's frame units.
+    let frames = r.section("frames").unwrap();
+    let grids: Vec<_> = frames.figures().collect();
+    assert_eq!(grids.len(), 2, "{:?}", frames.blocks);
+    assert!(
+        !frames.blocks.iter().any(|b| matches!(b, Block::Warning(_))),
+        "{:?}",
+        frames.blocks
+    );
+    let grid = quovla_image::decode_encoded(&grids[0].png).unwrap();
+    let first = rgb_frame(0);
+    let p = grid.get_pixel(6 + 7, 6 + 20 + 11).0;
+    let at = ((11 * W + 7) * 3) as usize;
+    assert_eq!(&p[..], &first[at..at + 3]);
 }
 
 const METRICS: &str = r#"{"step":10,"loss":3.9,"l_q":1.9,"l_tc":0.0001,"l_r":2.0,"hinge_active":0.125,"gate":0.55,"quant_error":0.0068,"lr":0.0002,"grad_norm":13.1,"samples_per_s":7.5,"truncated_prompts":0}

@@ -100,6 +100,20 @@ fn the_fixtures_reports_hold_what_the_fixtures_hold() {
         "{:?}",
         c.flags
     );
+    let ids: Vec<_> = c.sections.iter().map(|s| s.id.as_str()).collect();
+    assert_eq!(
+        ids,
+        [
+            "overview",
+            "split",
+            "padding",
+            "norm-stats",
+            "state",
+            "actions",
+            "frames"
+        ]
+    );
+    assert_eq!(c.section("frames").unwrap().figures().count(), 2);
     let split = c.section("split").unwrap().tables().next().unwrap();
     assert_eq!(split.column("episodes").unwrap(), ["18", "2"]);
 
