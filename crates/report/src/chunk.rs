@@ -12,6 +12,10 @@ use crate::error::{ReportError, Result};
 use crate::model::{num, percent, Block, Cell, Missing, Report, Section, Subject, Table};
 use crate::plot::{self, Series};
 
+/// Largest horizon and max_dim a report accepts (openpi's are 50 and 32).
+const MAX_HORIZON: usize = 100_000;
+const MAX_DIM: usize = 100_000;
+
 /// What one pass over a split gathers.
 #[derive(Debug, Default)]
 struct SplitScan {
@@ -28,6 +32,16 @@ struct SplitScan {
 pub(crate) fn report(root: &Path) -> Result<Report> {
     let ds = ChunkDataset::open(root).map_err(ReportError::Dataset)?;
     let info = ds.info().clone();
+    // The counters below are sized by these: refuse what no chunk dataset holds rather than
+    // allocate what a damaged chunk_info.json says.
+    if !(1..=MAX_HORIZON).contains(&info.horizon) || !(1..=MAX_DIM).contains(&info.max_dim) {
+        return Err(ReportError::Dataset(quovla_dataset::Error::Spec(format!(
+            "{}: horizon {} and max_dim {} must be within 1..={MAX_HORIZON} and 1..={MAX_DIM}",
+            root.join("meta/chunk_info.json").display(),
+            info.horizon,
+            info.max_dim
+        ))));
+    }
     let (sd, ad, max_dim, horizon) = (
         info.state.dim.min(info.max_dim),
         info.actions.dim.min(info.max_dim),

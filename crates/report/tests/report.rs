@@ -377,6 +377,20 @@ fn a_chunk_dataset_report_shows_split_padding_and_normalized_dims() {
     assert!((-1.2..-0.9).contains(&min), "{min}");
     assert!(r.section("norm-stats").unwrap().tables().count() == 2);
     assert!(flags_text(&r).contains("state dim 2 (gripper)"));
+    // A damaged chunk_info.json asking for an absurd horizon is refused, not allocated.
+    let copy = tmp.join("chunks-damaged");
+    std::fs::create_dir_all(copy.join("meta")).unwrap();
+    let mut info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(chunks.join("meta/chunk_info.json")).unwrap())
+            .unwrap();
+    info["horizon"] = serde_json::json!(1u64 << 50);
+    std::fs::write(copy.join("meta/chunk_info.json"), info.to_string()).unwrap();
+    let e = build(&copy).unwrap_err();
+    let msg = format!("{e}: {}", std::error::Error::source(&e).unwrap());
+    assert!(
+        msg.contains("chunk_info.json: horizon 1125899906842624"),
+        "{msg}"
+    );
     // Sample frames from the chunk rows: the PNG camera and the video camera's frame units.
     let frames = r.section("frames").unwrap();
     let grids: Vec<_> = frames.figures().collect();
