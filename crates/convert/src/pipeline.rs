@@ -463,17 +463,21 @@ mod tests {
         }
     }
 
-    #[test]
-    fn an_unsized_camera_takes_the_first_episodes_size_and_refuses_another() {
-        let dir = std::env::temp_dir().join(format!("quovla-lazy-writer-{}", std::process::id()));
-        let spec = DatasetSpec {
+    fn one_camera(camera: CameraFeature) -> DatasetSpec {
+        DatasetSpec {
             fps: 10,
             robot_type: None,
             state: None,
             action: None,
             extra: Vec::new(),
-            cameras: vec![CameraFeature::rgb("cam", 0, 0, ImageFormat::Jpeg)],
-        };
+            cameras: vec![camera],
+        }
+    }
+
+    #[test]
+    fn an_unsized_camera_takes_the_first_episodes_size_and_refuses_another() {
+        let dir = std::env::temp_dir().join(format!("quovla-lazy-writer-{}", std::process::id()));
+        let spec = one_camera(CameraFeature::rgb("cam", 0, 0, ImageFormat::Jpeg));
         let mut lazy = LazyWriter::new(&dir.join("ds"), spec, WriteOptions::default()).unwrap();
         assert!(lazy.writer.is_none());
         lazy.for_episode(&episode("a.mcap", 0, (80, 60))).unwrap();
@@ -506,14 +510,7 @@ mod tests {
     #[test]
     fn an_odd_first_frame_is_refused_for_video() {
         let dir = std::env::temp_dir().join(format!("quovla-lazy-video-{}", std::process::id()));
-        let spec = DatasetSpec {
-            fps: 10,
-            robot_type: None,
-            state: None,
-            action: None,
-            extra: Vec::new(),
-            cameras: vec![CameraFeature::video("cam", 0, 0, Default::default())],
-        };
+        let spec = one_camera(CameraFeature::video("cam", 0, 0, Default::default()));
         let mut lazy = LazyWriter::new(&dir.join("ds"), spec, WriteOptions::default()).unwrap();
         let err = lazy
             .for_episode(&episode("a.mcap", 0, (81, 60)))

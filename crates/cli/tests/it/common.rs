@@ -17,3 +17,37 @@ pub fn quovla(args: &[&str]) -> Output {
 pub fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
+
+/// The fixtures converted with fixtures/convert.toml into `root/<frames>` (as `make convert`
+/// does) and chunked into `root/<chunks>` (as `make chunk` does).
+pub fn fixtures_chunked(root: &Path, frames: &str, chunks: &str) -> (PathBuf, PathBuf) {
+    let (frames, chunks) = (root.join(frames), root.join(chunks));
+    let fixtures = repo().join("fixtures");
+    let show = |p: &Path| p.display().to_string();
+    for args in [
+        vec![
+            "convert".to_string(),
+            "--config".into(),
+            show(&fixtures.join("convert.toml")),
+            "--output".into(),
+            show(&frames),
+            "--quiet".into(),
+            show(&fixtures),
+        ],
+        vec![
+            "chunk".into(),
+            show(&frames),
+            "--output".into(),
+            show(&chunks),
+        ],
+    ] {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = quovla(&args);
+        assert!(
+            out.status.success(),
+            "quovla {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    (frames, chunks)
+}

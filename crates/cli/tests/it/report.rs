@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use quovla_testkit::TempDir;
 
-use crate::common::{quovla, repo};
+use crate::common::{fixtures_chunked, quovla};
 
 fn s(p: &Path) -> String {
     p.display().to_string()
@@ -25,20 +25,7 @@ fn ok(args: &[&str]) -> String {
 
 /// The fixtures converted (as `make convert` does) and chunked (as `make chunk` does).
 fn fixtures(root: &Path) -> (PathBuf, PathBuf) {
-    let frames = root.join("fixtures-dataset");
-    let chunks = root.join("fixtures-chunks");
-    let fixtures = repo().join("fixtures");
-    ok(&[
-        "convert",
-        "--config",
-        &s(&fixtures.join("convert.toml")),
-        "--output",
-        &s(&frames),
-        "--quiet",
-        &s(&fixtures),
-    ]);
-    ok(&["chunk", &s(&frames), "--output", &s(&chunks)]);
-    (frames, chunks)
+    fixtures_chunked(root, "fixtures-dataset", "fixtures-chunks")
 }
 
 #[test]

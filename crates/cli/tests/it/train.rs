@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use quovla_testkit::TempDir;
 
-use crate::common::{quovla, repo};
+use crate::common::{fixtures_chunked, quovla};
 
 /// Runs `quovla` and asserts it succeeded, showing its stderr otherwise.
 fn quovla_ok(args: &[&str]) -> std::process::Output {
@@ -26,20 +26,7 @@ fn s(p: &Path) -> String {
 
 /// The fixtures converted and chunked (no augmentation randomness is involved in building).
 fn chunks(root: &Path) -> PathBuf {
-    let frames = root.join("frames");
-    let chunks = root.join("chunks");
-    let fixtures = repo().join("fixtures");
-    quovla_ok(&[
-        "convert",
-        "--config",
-        &s(&fixtures.join("convert.toml")),
-        "--output",
-        &s(&frames),
-        "--quiet",
-        &s(&fixtures),
-    ]);
-    quovla_ok(&["chunk", &s(&frames), "--output", &s(&chunks)]);
-    chunks
+    fixtures_chunked(root, "frames", "chunks").1
 }
 
 fn config(root: &Path, dataset: &Path, run: &str, extra: &str) -> PathBuf {
