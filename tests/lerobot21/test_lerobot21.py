@@ -183,8 +183,13 @@ def test_lerobot_044_converts_it_back_to_our_v30(datasets_, copy_of, tmp_path):
             assert eb[col] == eo[col], col
         assert pq.read_table(root / "meta" / "tasks.parquet").to_pydict()["task_index"] == pq.read_table(v30 / "meta" / "tasks.parquet").to_pydict()["task_index"]
         # And quovla reads LeRobot's conversion back: its stats.json has no quantiles (v2.1 has
-        # none; LeRobot's augment_dataset_quantile_stats adds them), `quovla stats` writes them.
+        # none; LeRobot's augment_dataset_quantile_stats adds them), which validate reports as
+        # a warning, and `quovla stats` writes them.
+        r = run("validate", root)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "has no q01/" in r.stdout, r.stdout
         r = run("stats", root)
         assert r.returncode == 0, r.stderr
         r = run("validate", root)
         assert r.returncode == 0, r.stdout + r.stderr
+        assert "has no q01/" not in r.stdout, r.stdout

@@ -9,6 +9,10 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+/// Counts heap bytes so the memory plan can measure a step's activations (crates/train plan).
+#[global_allocator]
+static ALLOCATOR: quovla_train::plan::CountingAlloc = quovla_train::plan::CountingAlloc;
+
 mod cat;
 mod chunk_cmd;
 mod convert;

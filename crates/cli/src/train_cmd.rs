@@ -32,6 +32,14 @@ pub struct TrainArgs {
     /// Print the summary as one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// Print the memory plan (parameters, gradients, optimizer state per part, measured
+    /// activations, the loader) and exit without training.
+    #[arg(long)]
+    pub plan: bool,
+    /// With the plan: the largest batch whose weights, gradients, optimizer state and
+    /// activations fit this much device memory (`80GiB`, `24GB`).
+    #[arg(long, value_name = "BYTES")]
+    pub gpu_memory: Option<String>,
 }
 
 /// Arguments of `quovla sample`.
@@ -91,6 +99,32 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
     // One pool of worker threads, not two spinning against each other (bench/README.md).
     crate::process::share_one_pool();
     let config = TrainConfig::load(&args.config)?;
+    let gpu_memory = args
+        .gpu_memory
+        .as_deref()
+        .map(|t| {
+            quovla_train::plan::parse_bytes(t)
+                .with_context(|| format!("--gpu-memory {t:?}: expected a size like 80GiB or 24GB"))
+        })
+        .transpose()?;
+    if args.plan {
+        let plan = quovla_model::threads::on_worker(|| quovla_train::trainer::plan_only(&config))
+            .with_context(|| format!("planning {}", args.config.display()))?;
+        let mut out = std::io::stdout().lock();
+        if args.json {
+            let largest = gpu_memory.and_then(|m| plan.largest_batch(m));
+            serde_json::to_writer(
+                &mut out,
+                &serde_json::json!({"plan": plan, "cpu_total_bytes": plan.cpu_total_bytes(), "largest_batch": largest}),
+            )?;
+            writeln!(out)?;
+        } else {
+            for line in quovla_train::plan::render(&plan, gpu_memory) {
+                writeln!(out, "{line}")?;
+            }
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
     crate::stale::clean_inside(
         &config
             .output
@@ -136,6 +170,13 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
                 bar.suspend(|| eprintln!("{line}"));
             }
             lines.push(line);
+        }
+        Event::Plan(plan) => {
+            if !args.quiet {
+                for line in quovla_train::plan::render(plan, gpu_memory) {
+                    eprintln!("{line}");
+                }
+            }
         }
         Event::ValidationOff(reason) => {
             bar.suspend(|| eprintln!("warning: {reason}"));

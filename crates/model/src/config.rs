@@ -184,6 +184,48 @@ pub struct ModelConfig {
     pub ln_eps: f64,
     /// RoPE base.
     pub rope_theta: f64,
+    /// LoRA adapters on the VLM's Gemma projections (`None`: none, both presets).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lora: Option<LoraConfig>,
+}
+
+/// Low-rank adapters `W + (alpha / rank) · B·A` on each of the VLM's Gemma projections
+/// ([`LORA_TARGETS`]): `A [rank, in]` starts Normal(0, 1/√in), `B [out, rank]` at zero, so a
+/// fresh adapter changes nothing (DESIGN §21).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoraConfig {
+    /// The adapters' rank `r`.
+    pub rank: usize,
+    /// The scale's numerator: the update is `(alpha / rank) · B·A`.
+    pub alpha: f64,
+}
+
+impl LoraConfig {
+    /// `alpha / rank`.
+    pub fn scale(&self) -> f64 {
+        self.alpha / self.rank.max(1) as f64
+    }
+}
+
+/// The Gemma projections of the VLM that LoRA adapts (openpi's `gemma_2b_lora`: attention and
+/// MLP).
+pub const LORA_TARGETS: [&str; 7] = [
+    "self_attn.q_proj",
+    "self_attn.k_proj",
+    "self_attn.v_proj",
+    "self_attn.o_proj",
+    "mlp.gate_proj",
+    "mlp.up_proj",
+    "mlp.down_proj",
+];
+
+/// The adapter tensors' names beside `{prefix}.weight`.
+pub fn lora_names(prefix: &str) -> (String, String) {
+    (
+        format!("{prefix}.lora_A.weight"),
+        format!("{prefix}.lora_B.weight"),
+    )
 }
 
 impl ModelConfig {
@@ -244,6 +286,7 @@ impl ModelConfig {
             rms_eps: 1e-6,
             ln_eps: 1e-6,
             rope_theta: 10_000.0,
+            lora: None,
         }
     }
 
@@ -295,6 +338,7 @@ impl ModelConfig {
             rms_eps: 1e-6,
             ln_eps: 1e-6,
             rope_theta: 10_000.0,
+            lora: None,
         }
     }
 
@@ -371,6 +415,14 @@ impl ModelConfig {
         if self.horizon < 3 {
             return Err("horizon must be at least 3 (C(v) uses second differences)".into());
         }
+        if let Some(l) = self.lora {
+            if l.rank == 0 || !(l.alpha.is_finite() && l.alpha > 0.0) {
+                return Err(format!(
+                    "lora: rank {} must be at least 1 and alpha {} positive",
+                    l.rank, l.alpha
+                ));
+            }
+        }
         Ok(())
     }
 
@@ -419,6 +471,27 @@ impl ModelConfig {
         let lm = "paligemma_with_expert.paligemma.model.language_model";
         for i in 0..self.vlm.layers {
             gemma_layer(&mut s, &format!("{lm}.layers.{i}"), &self.vlm, None);
+            if let Some(l) = self.lora {
+                let g = &self.vlm;
+                let (q, kv) = (g.heads * g.head_dim, g.kv_heads * g.head_dim);
+                for (target, fan_in, fan_out) in [
+                    ("self_attn.q_proj", g.width, q),
+                    ("self_attn.k_proj", g.width, kv),
+                    ("self_attn.v_proj", g.width, kv),
+                    ("self_attn.o_proj", q, g.width),
+                    ("mlp.gate_proj", g.width, g.mlp),
+                    ("mlp.up_proj", g.width, g.mlp),
+                    ("mlp.down_proj", g.mlp, g.width),
+                ] {
+                    let (a, b) = lora_names(&format!("{lm}.layers.{i}.{target}"));
+                    s.add(
+                        a,
+                        &[l.rank, fan_in],
+                        Init::Normal(1.0 / (fan_in as f64).sqrt()),
+                    );
+                    s.add(b, &[fan_out, l.rank], Init::Zeros);
+                }
+            }
         }
         s.add(format!("{lm}.norm.weight"), &[self.vlm.width], Init::Zeros);
 
@@ -511,6 +584,18 @@ impl ModelConfig {
         .iter()
         .map(|p| format!("{last}.{p}"))
         .collect();
+        if self.lora.is_some() {
+            for target in [
+                "self_attn.q_proj",
+                "self_attn.o_proj",
+                "mlp.gate_proj",
+                "mlp.up_proj",
+                "mlp.down_proj",
+            ] {
+                let (a, b) = lora_names(&format!("{last}.{target}"));
+                names.extend([a, b]);
+            }
+        }
         names.push(format!("{lm}.norm.weight"));
         names
     }
@@ -520,29 +605,92 @@ impl ModelConfig {
         let mut c = ParamCount::default();
         for spec in self.param_specs() {
             let n: usize = spec.shape.iter().product();
-            let n = n as u64;
-            let name = spec.name.as_str();
-            if name.contains(".vision_tower.") {
-                c.vision += n;
-            } else if name.contains("multi_modal_projector") {
-                c.projector += n;
-            } else if name.ends_with("lm_head.weight") {
-                c.token_embedding += n;
-            } else if name.contains(".language_model.") {
-                c.gemma += n;
-            } else if name.starts_with("quovla.expert_prefix.") {
-                c.expert_prefix += n;
-            } else if name.contains(".gemma_expert.") && name.contains(".dense.") {
-                c.expert_adarms += n;
-            } else if name.contains(".gemma_expert.") {
-                c.expert += n;
-            } else if name.starts_with("quovla.quotient.") {
-                c.quotient += n;
-            } else {
-                c.action_heads += n;
-            }
+            *c.part_mut(ParamPart::of(&spec.name)) += n as u64;
         }
         c
+    }
+}
+
+/// The part of the model a parameter belongs to, by its name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ParamPart {
+    /// SigLIP.
+    Vision,
+    /// The linear projector.
+    Projector,
+    /// The (tied) token embedding.
+    TokenEmbedding,
+    /// Gemma layers and final norm.
+    Gemma,
+    /// The action expert's layers (attention and MLP).
+    Expert,
+    /// The expert's adaRMS modulation dense layers.
+    ExpertAdarms,
+    /// The expert's projections of the prefix (quovla's addition).
+    ExpertPrefix,
+    /// `action_in_proj`, `action_out_proj`, `time_mlp_*`, `quovla.state_proj`.
+    ActionHeads,
+    /// The quotient block(s) and α.
+    Quotient,
+    /// LoRA adapters on the VLM.
+    Lora,
+}
+
+impl ParamPart {
+    /// Every part, in the order reports list them.
+    pub const ALL: [ParamPart; 10] = [
+        ParamPart::Vision,
+        ParamPart::Projector,
+        ParamPart::TokenEmbedding,
+        ParamPart::Gemma,
+        ParamPart::Expert,
+        ParamPart::ExpertAdarms,
+        ParamPart::ExpertPrefix,
+        ParamPart::ActionHeads,
+        ParamPart::Quotient,
+        ParamPart::Lora,
+    ];
+
+    /// The part of the parameter `name`.
+    pub fn of(name: &str) -> ParamPart {
+        if name.contains(".lora_A.") || name.contains(".lora_B.") {
+            ParamPart::Lora
+        } else if name.contains(".vision_tower.") {
+            ParamPart::Vision
+        } else if name.contains("multi_modal_projector") {
+            ParamPart::Projector
+        } else if name.ends_with("lm_head.weight") {
+            ParamPart::TokenEmbedding
+        } else if name.contains(".language_model.") {
+            ParamPart::Gemma
+        } else if name.starts_with("quovla.expert_prefix.") {
+            ParamPart::ExpertPrefix
+        } else if name.contains(".gemma_expert.") && name.contains(".dense.") {
+            ParamPart::ExpertAdarms
+        } else if name.contains(".gemma_expert.") {
+            ParamPart::Expert
+        } else if name.starts_with("quovla.quotient.") {
+            ParamPart::Quotient
+        } else {
+            ParamPart::ActionHeads
+        }
+    }
+
+    /// Its name in reports.
+    pub fn label(self) -> &'static str {
+        match self {
+            ParamPart::Vision => "vision tower",
+            ParamPart::Projector => "projector",
+            ParamPart::TokenEmbedding => "token embedding",
+            ParamPart::Gemma => "gemma (VLM)",
+            ParamPart::Expert => "action expert",
+            ParamPart::ExpertAdarms => "expert adaRMS",
+            ParamPart::ExpertPrefix => "expert prefix proj.",
+            ParamPart::ActionHeads => "action heads",
+            ParamPart::Quotient => "quotient block",
+            ParamPart::Lora => "LoRA adapters",
+        }
     }
 }
 
@@ -567,9 +715,26 @@ pub struct ParamCount {
     pub action_heads: u64,
     /// The quotient block(s) and α.
     pub quotient: u64,
+    /// LoRA adapters.
+    pub lora: u64,
 }
 
 impl ParamCount {
+    fn part_mut(&mut self, part: ParamPart) -> &mut u64 {
+        match part {
+            ParamPart::Vision => &mut self.vision,
+            ParamPart::Projector => &mut self.projector,
+            ParamPart::TokenEmbedding => &mut self.token_embedding,
+            ParamPart::Gemma => &mut self.gemma,
+            ParamPart::Expert => &mut self.expert,
+            ParamPart::ExpertAdarms => &mut self.expert_adarms,
+            ParamPart::ExpertPrefix => &mut self.expert_prefix,
+            ParamPart::ActionHeads => &mut self.action_heads,
+            ParamPart::Quotient => &mut self.quotient,
+            ParamPart::Lora => &mut self.lora,
+        }
+    }
+
     /// Everything.
     pub fn total(&self) -> u64 {
         self.vision
@@ -581,6 +746,7 @@ impl ParamCount {
             + self.expert_prefix
             + self.action_heads
             + self.quotient
+            + self.lora
     }
 }
 

@@ -4,7 +4,9 @@
 use candle_core::{DType, Device, Tensor, D};
 use serde::Serialize;
 
-use crate::config::{GemmaConfig, ModelConfig, ObjectiveConfig, QuotientRoute, RawRoute};
+use crate::config::{
+    lora_names, GemmaConfig, ModelConfig, ObjectiveConfig, QuotientRoute, RawRoute,
+};
 use crate::error::{ModelError, Result};
 use crate::objective::{self, ObjectiveMetrics};
 use crate::ops;
@@ -86,6 +88,23 @@ impl Prefix {
     }
 }
 
+impl Prefix {
+    /// The VLM's outputs cut from the graph (`state_cond` is quovla's projection, not the
+    /// VLM's, and stays on it).
+    pub fn vlm_detached(&self) -> Prefix {
+        Prefix {
+            hidden: self.hidden.detach(),
+            layer_inputs: self.layer_inputs.iter().map(Tensor::detach).collect(),
+            kv: self
+                .kv
+                .iter()
+                .map(|(k, v)| (k.detach(), v.detach()))
+                .collect(),
+            ..self.clone()
+        }
+    }
+}
+
 /// The expert's view of one prefix: per expert layer, the prefix keys (with RoPE) and values
 /// it attends to beside its own.
 #[derive(Debug, Clone)]
@@ -132,6 +151,10 @@ pub struct TrainInput {
     pub actions: Tensor,
     /// How many leading action dims are real (the rest is padding and enters no loss term).
     pub real_action_dims: usize,
+    /// The VLM (PaliGemma: vision tower, projector, Gemma) gets no update: its outputs enter
+    /// the quotient block and the expert cut from the graph, so the backward pass never walks
+    /// it and its activations are freed after the forward. The values are the same.
+    pub vlm_frozen: bool,
 }
 
 /// Everything one training step measured.
@@ -243,13 +266,51 @@ impl QuoVla {
     }
 
     fn lin(&self, x: &Tensor, prefix: &str, bias: bool) -> Result<Tensor> {
-        let w = self.p(&format!("{prefix}.weight"))?;
+        let w = self.weight(prefix)?;
         let b = if bias {
             Some(self.p(&format!("{prefix}.bias"))?)
         } else {
             None
         };
-        Ok(ops::linear(x, w, b)?)
+        Ok(ops::linear(x, &w, b)?)
+    }
+
+    /// `{prefix}.weight`, with its LoRA update `(alpha / r) · B·A` added when it has adapters.
+    fn weight(&self, prefix: &str) -> Result<Tensor> {
+        let w = self.p(&format!("{prefix}.weight"))?;
+        let Some(lora) = self.config.lora else {
+            return Ok(w.clone());
+        };
+        let (a, b) = lora_names(prefix);
+        if !self.params.contains(&a) {
+            return Ok(w.clone());
+        }
+        let update = (self.p(&b)?.matmul(self.p(&a)?)? * lora.scale())?;
+        // The base weight is frozen under LoRA: a constant, so no gradient is made for it.
+        Ok((w.detach() + update)?)
+    }
+
+    /// The same model with every LoRA update merged into its weight and no adapters (what
+    /// sampling and serving run, and what an export holds): its outputs equal this model's
+    /// to rounding. A model without adapters is returned as is.
+    pub fn merged_lora(&self) -> Result<QuoVla> {
+        if self.config.lora.is_none() {
+            return Ok(self.clone());
+        }
+        let config = ModelConfig {
+            lora: None,
+            ..self.config.clone()
+        };
+        let merged = QuoVla::new(config, 0, &self.device)?;
+        let names: Vec<String> = merged.params.names().map(str::to_string).collect();
+        for name in names {
+            let value = match name.strip_suffix(".weight") {
+                Some(prefix) => self.weight(prefix)?,
+                None => self.p(&name)?.clone(),
+            };
+            merged.params.set(&name, &value, "the LoRA merge")?;
+        }
+        Ok(merged)
     }
 
     /// SigLIP over `[N, 3, S, S]` images, then the projector: `[N, tokens, d]`.
@@ -538,8 +599,8 @@ impl QuoVla {
     fn geglu(&self, h: &Tensor, l: &str) -> Result<Tensor> {
         let hidden = ops::gated_gelu(
             h,
-            self.p(&format!("{l}.mlp.gate_proj.weight"))?,
-            self.p(&format!("{l}.mlp.up_proj.weight"))?,
+            &self.weight(&format!("{l}.mlp.gate_proj"))?,
+            &self.weight(&format!("{l}.mlp.up_proj"))?,
         )?;
         self.lin(&hidden, &format!("{l}.mlp.down_proj"), false)
     }
@@ -809,6 +870,11 @@ impl QuoVla {
     ) -> Result<Branches> {
         let (x_t, u) = flow.interpolate(&input.actions)?;
         let prefix = self.prefix(&input.prefix)?;
+        let prefix = if input.vlm_frozen {
+            prefix.vlm_detached()
+        } else {
+            prefix
+        };
         let (ctx_q, quotient) = self.quantized_context(&prefix)?;
         let v_q = self.velocity(&ctx_q, &x_t, &flow.tau)?;
         let (v_r, v_r_trained) = if raw_branch {

@@ -132,8 +132,14 @@ pub struct AdamW {
     v: Vec<Tensor>,
     step: u64,
     /// Parameters left as they are (`freeze` in the train config; not part of the saved
-    /// state: the config sets it on every start).
+    /// state: the config sets it on every start). Their moments are not kept (an empty
+    /// tensor stands in) and not saved: a frozen VLM's would be twice its weights.
     frozen: std::collections::BTreeSet<String>,
+}
+
+/// The stand-in for the moments of a frozen (or, in a loaded state, unsaved) parameter.
+fn no_moments(device: &candle_core::Device) -> Result<Tensor> {
+    Tensor::zeros(0, DType::F32, device).ctx(|| "an empty moment".into())
 }
 
 /// One AdamW update's scalars.
@@ -214,32 +220,54 @@ fn check_names(params: &[(String, Var)]) -> Result<()> {
 impl AdamW {
     /// Zero moments for `params` (sorted by name, unique).
     pub fn new(params: &[(String, Var)], options: AdamWOptions) -> Result<AdamW> {
+        Self::with_frozen(params, options, &[])
+    }
+
+    /// [`AdamW::new`] with `frozen` left alone from the start: no moments are allocated for
+    /// them. Unknown names are an error.
+    pub fn with_frozen(
+        params: &[(String, Var)],
+        options: AdamWOptions,
+        frozen: &[String],
+    ) -> Result<AdamW> {
         check_names(params)?;
+        let names: Vec<String> = params.iter().map(|(n, _)| n.clone()).collect();
+        let frozen: std::collections::BTreeSet<String> = frozen.iter().cloned().collect();
+        if let Some(unknown) = frozen.iter().find(|n| names.binary_search(n).is_err()) {
+            return Err(Error::param(unknown, "no such parameter to freeze"));
+        }
         let mut m = Vec::with_capacity(params.len());
         let mut v = Vec::with_capacity(params.len());
         for (name, p) in params {
-            let z = Tensor::zeros(p.shape(), DType::F32, p.device())
-                .ctx(|| format!("zero moments of {name}"))?;
+            let z = if frozen.contains(name) {
+                no_moments(p.device())?
+            } else {
+                Tensor::zeros(p.shape(), DType::F32, p.device())
+                    .ctx(|| format!("zero moments of {name}"))?
+            };
             m.push(z.clone());
             v.push(z);
         }
         Ok(AdamW {
             options,
-            names: params.iter().map(|(n, _)| n.clone()).collect(),
+            names,
             m,
             v,
             step: 0,
-            frozen: Default::default(),
+            frozen,
         })
     }
 
-    /// Leaves these parameters (and their moments) untouched from now on; their gradients
-    /// do not count towards the clipped global norm. Unknown names are an error.
+    /// Leaves these parameters untouched from now on (their moments are dropped); their
+    /// gradients do not count towards the clipped global norm. Unknown names are an error.
     pub fn freeze(&mut self, names: impl IntoIterator<Item = String>) -> Result<()> {
         for name in names {
-            if !self.names.contains(&name) {
+            let Ok(i) = self.names.binary_search(&name) else {
                 return Err(Error::param(&name, "no such parameter to freeze"));
-            }
+            };
+            let empty = no_moments(self.m[i].device())?;
+            self.m[i] = empty.clone();
+            self.v[i] = empty;
             self.frozen.insert(name);
         }
         Ok(())
@@ -273,6 +301,15 @@ impl AdamW {
                 return Err(Error::param(
                     name,
                     format!("expected parameter {own:?} at this place (names must match the optimizer's, sorted)"),
+                ));
+            }
+            if self.frozen.contains(own) {
+                continue;
+            }
+            if m.elem_count() == 0 && p.elem_count() > 0 {
+                return Err(Error::param(
+                    name,
+                    "no optimizer state: it was frozen when the state was saved",
                 ));
             }
             if p.dims() != m.dims() {
@@ -428,6 +465,9 @@ impl AdamW {
     pub fn save(&self, path: &Path) -> Result<()> {
         let mut map: HashMap<String, Tensor> = HashMap::with_capacity(2 * self.names.len() + 1);
         for ((name, m), v) in self.names.iter().zip(&self.m).zip(&self.v) {
+            if self.frozen.contains(name) {
+                continue;
+            }
             map.insert(format!("m.{name}"), m.clone());
             map.insert(format!("v.{name}"), v.clone());
         }
@@ -439,9 +479,10 @@ impl AdamW {
         candle_core::safetensors::save(&map, path).map_err(|e| Error::format(path, e.to_string()))
     }
 
-    /// Reads a state written by [`AdamW::save`] for `params` (sorted by name): every
-    /// parameter must have both moments with its shape, and the file nothing else; errors
-    /// name the file and the tensor.
+    /// Reads a state written by [`AdamW::save`] for `params` (sorted by name): a parameter's
+    /// moments have its shape, or are both absent (it was frozen; stepping it without
+    /// freezing it again is an error), and the file holds nothing else; errors name the file
+    /// and the tensor.
     pub fn load(path: &Path, params: &[(String, Var)], options: AdamWOptions) -> Result<AdamW> {
         check_names(params)?;
         if !path.is_file() {
@@ -475,6 +516,12 @@ impl AdamW {
         let mut m = Vec::with_capacity(params.len());
         let mut v = Vec::with_capacity(params.len());
         for (name, p) in params {
+            let (mk, vk) = (format!("m.{name}"), format!("v.{name}"));
+            if !map.contains_key(&mk) && !map.contains_key(&vk) {
+                m.push(no_moments(&device)?);
+                v.push(no_moments(&device)?);
+                continue;
+            }
             for (prefix, out) in [("m", &mut m), ("v", &mut v)] {
                 let key = format!("{prefix}.{name}");
                 let t = map.remove(&key).ok_or_else(|| {
@@ -897,5 +944,53 @@ mod tests {
         assert_ne!(a.as_tensor().to_vec1::<f32>().unwrap(), vec![1.0, 2.0]);
         // Only a's gradient (2, 4) counts: √20.
         assert!((s.grad_norm - 20f64.sqrt()).abs() < 1e-5, "{}", s.grad_norm);
+    }
+
+    #[test]
+    fn frozen_parameters_have_no_moments_saved_or_kept() {
+        let dev = Device::Cpu;
+        let a = Var::new(&[1f32, 2.0], &dev).unwrap();
+        let b = Var::new(&[3f32, 4.0, 5.0], &dev).unwrap();
+        let params = vec![("a".to_string(), a.clone()), ("b".to_string(), b.clone())];
+        let grads = |params: &[(String, Var)]| {
+            params
+                .iter()
+                .map(|(_, p)| p.as_tensor().sqr().unwrap().sum_all().unwrap())
+                .reduce(|x, y| (x + y).unwrap())
+                .unwrap()
+                .backward()
+                .unwrap()
+        };
+        assert!(AdamW::with_frozen(&params, AdamWOptions::default(), &["c".into()]).is_err());
+        let mut opt = AdamW::with_frozen(&params, AdamWOptions::default(), &["b".into()]).unwrap();
+        assert_eq!(opt.m[1].elem_count() + opt.v[1].elem_count(), 0);
+        opt.step(&params, &grads(&params), 0.1).unwrap();
+        assert_eq!(b.as_tensor().to_vec1::<f32>().unwrap(), vec![3.0, 4.0, 5.0]);
+        let dir = std::env::temp_dir().join(format!("quovla-adamw-frozen-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("opt.safetensors");
+        opt.save(&path).unwrap();
+        let saved = candle_core::safetensors::load(&path, &dev).unwrap();
+        let mut keys: Vec<&String> = saved.keys().collect();
+        keys.sort();
+        assert_eq!(
+            keys,
+            [
+                &"m.a".to_string(),
+                &STEP_TENSOR.to_string(),
+                &"v.a".to_string()
+            ]
+        );
+        // Resumed with b frozen again: fine. Resumed with b trainable: an error naming it.
+        let mut again = AdamW::load(&path, &params, AdamWOptions::default()).unwrap();
+        again.freeze(["b".to_string()]).unwrap();
+        again.step(&params, &grads(&params), 0.1).unwrap();
+        let mut thawed = AdamW::load(&path, &params, AdamWOptions::default()).unwrap();
+        let e = thawed
+            .step(&params, &grads(&params), 0.1)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains('b') && e.contains("frozen"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -125,11 +125,19 @@ pub struct TrainConfig {
     pub state_cond: bool,
     /// Parameter-name prefixes left untrained (openpi's freeze filter), e.g. the vision tower
     /// `paligemma_with_expert.paligemma.model.vision_tower.`; each must match a parameter.
+    /// `"vision"` names the vision tower and `"vlm"` the whole VLM (PaliGemma: vision tower,
+    /// projector, Gemma; the expert, the quotient block and the action heads train). With the
+    /// whole VLM frozen, the backward pass skips it.
     #[serde(default)]
     pub freeze: Vec<String>,
     /// Prompt tokens per sample (padded or cut); default: the preset's (tiny 96, pi05 200).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_token_len: Option<usize>,
+    /// LoRA adapters of rank `rank` on the VLM's Gemma projections; the rest of the VLM is
+    /// then frozen (the expert, quotient block and action heads train as usual). Sampling
+    /// and serving merge the adapters into the weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lora: Option<LoraSettings>,
     /// The quotient block.
     #[serde(default)]
     pub quotient: QuotientConfig,
@@ -366,6 +374,42 @@ impl Default for CheckpointConfig {
     }
 }
 
+/// `[lora]`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoraSettings {
+    /// The adapters' rank (1 to 1024).
+    pub rank: usize,
+    /// The update is `(alpha / rank) · B·A`; default `alpha = rank` (openpi's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alpha: Option<f64>,
+}
+
+impl LoraSettings {
+    /// The model's form.
+    pub fn model(&self) -> quovla_model::config::LoraConfig {
+        quovla_model::config::LoraConfig {
+            rank: self.rank,
+            alpha: self.alpha.unwrap_or(self.rank as f64),
+        }
+    }
+}
+
+/// The VLM's parameters (PaliGemma) share this prefix.
+pub const VLM_PREFIX: &str = "paligemma_with_expert.paligemma.";
+
+/// The vision tower's parameters share this prefix.
+pub const VISION_PREFIX: &str = "paligemma_with_expert.paligemma.model.vision_tower.";
+
+/// The prefix a `freeze` alias stands for: `"vision"`, `"vlm"`.
+pub fn freeze_alias(name: &str) -> Option<&'static str> {
+    match name {
+        "vision" => Some(VISION_PREFIX),
+        "vlm" => Some(VLM_PREFIX),
+        _ => None,
+    }
+}
+
 /// `[validation]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -439,6 +483,17 @@ impl TrainConfig {
     }
 
     fn check(&self) -> Result<(), Invalid> {
+        if let Some(l) = &self.lora {
+            if !(1..=1024).contains(&l.rank) {
+                return Err(invalid(
+                    "lora.rank",
+                    format!("{}: expected 1 to 1024", l.rank),
+                ));
+            }
+            if l.alpha.is_some_and(|a| !(a.is_finite() && a > 0.0)) {
+                return Err(invalid("lora.alpha", "expected a positive number"));
+            }
+        }
         if self.dataset.as_os_str().is_empty() {
             return Err(invalid("dataset", "must name a chunk dataset folder"));
         }

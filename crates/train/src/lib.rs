@@ -12,6 +12,8 @@
 //! - [`checkpoint`]: atomic checkpoint folders with `latest` resolution and pruning;
 //! - [`trainer`]: the training loop ([`trainer::train`]: steps, validation, checkpoints,
 //!   resume), reporting progress as events the caller prints;
+//! - [`plan`]: the memory plan (parameters, gradients, optimizer state per part, the
+//!   activations measured by probes, the loader) and the counting allocator it reads;
 //! - [`policy`]: a trained checkpoint loaded for inference (`quovla sample`, `quovla serve`).
 //!
 //! All randomness draws from [`quovla_model::Rng`], so a resumed run repeats an
@@ -23,6 +25,7 @@ pub mod checkpoint;
 pub mod config;
 mod error;
 pub mod loader;
+pub mod plan;
 pub mod policy;
 pub mod schedule;
 pub mod trainer;

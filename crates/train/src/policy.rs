@@ -77,6 +77,8 @@ impl Policy {
         let shape = checkpoint_shape(&ck, &config, state_norm.dims(), action_norm.dims())?;
         let model = QuoVla::new(model_config(&config, &shape)?, config.seed, device)?;
         ck.restore_model(&model, device)?;
+        // LoRA adapters merged into their weights once, not added at every forward pass.
+        let model = model.merged_lora()?;
         Ok(Policy {
             model,
             tokenizer: tokenizer(&config)?,

@@ -18,13 +18,8 @@ use crate::checkpoint::{self, Checkpoint, CheckpointState};
 use crate::config::{Preset, PromptFormat, Ste, TrainConfig};
 use crate::error::{CandleExt, Error, Result};
 use crate::loader::{Batch, DataShape, LoaderOptions, LoaderState, TrainLoader, ValidationLoader};
+use crate::plan::{self, CountingAlloc, MemoryPlan, ProbeShape, Trained};
 use crate::{AdamW, AdamWOptions, Schedule};
-
-/// Parameter-name prefixes only images reach: left untrained when no camera is used.
-const IMAGE_ONLY_PARAMS: [&str; 2] = [
-    "paligemma_with_expert.paligemma.model.vision_tower.",
-    "paligemma_with_expert.paligemma.model.multi_modal_projector.",
-];
 
 /// The model's configuration for a train config and a dataset's shape: the preset's sizes,
 /// the quotient switches of the config, horizon and padded action dim of the dataset.
@@ -56,6 +51,7 @@ pub fn model_config(config: &TrainConfig, shape: &DataShape) -> Result<ModelConf
     if let Some(n) = config.max_token_len {
         m.max_token_len = n;
     }
+    m.lora = config.lora.map(|l| l.model());
     m.horizon = shape.horizon;
     m.action_dim = shape.max_dim;
     m.check()
@@ -113,6 +109,7 @@ pub fn model_input(
         },
         actions: batch.actions.clone(),
         real_action_dims: shape.action_dim,
+        vlm_frozen: false,
     })
 }
 
@@ -180,6 +177,8 @@ pub enum Event<'a> {
     ValidationOff(ValidationOff),
     /// A checkpoint was written.
     Checkpoint(&'a Path),
+    /// The memory plan, before the model is made (sent once).
+    Plan(&'a MemoryPlan),
 }
 
 /// Why a run has no validation.
@@ -238,6 +237,59 @@ pub struct TrainSummary {
     pub checkpoint: Option<PathBuf>,
     /// Seconds.
     pub seconds: f64,
+    /// The plan printed at the start.
+    pub plan: MemoryPlan,
+    /// The heap's peak over the run, bytes (when the counting allocator is installed).
+    pub peak_heap_bytes: Option<u64>,
+}
+
+/// The memory plan of a run (see [`crate::plan`]): shapes, probes, the loader's buffers.
+pub fn memory_plan(
+    config: &TrainConfig,
+    dataset: &ChunkDataset,
+    loader_options: &LoaderOptions,
+    shape: &DataShape,
+    model_cfg: &ModelConfig,
+    trained: &Trained,
+) -> Result<MemoryPlan> {
+    let baseline = CountingAlloc::installed().then(CountingAlloc::live);
+    let activations = plan::probe_activations(
+        model_cfg,
+        ProbeShape {
+            cameras: loader_options.cameras.len(),
+            real_action_dims: shape.action_dim,
+        },
+        &config.objective,
+        trained.vlm_frozen,
+    )?;
+    Ok(MemoryPlan {
+        preset: model_cfg.preset.clone(),
+        batch_size: config.batch_size,
+        dtype: "f32",
+        parts: plan::parts(model_cfg, trained),
+        activations,
+        loader_bytes: Some(plan::loader_bytes(dataset, loader_options, shape)),
+        baseline_bytes: baseline,
+    })
+}
+
+/// The memory plan of a config, without training (`quovla train --plan`).
+pub fn plan_only(config: &TrainConfig) -> Result<MemoryPlan> {
+    config.validate()?;
+    let dataset = ChunkDataset::open(&config.dataset)?;
+    let loader_options = LoaderOptions::from_config(config, dataset.info())?;
+    let probe = ValidationLoader::new(&dataset, &loader_options, Some(0), &Device::Cpu)?;
+    let shape = probe.shape().clone();
+    let model_cfg = model_config(config, &shape)?;
+    let trained = plan::trained_parts(config, &model_cfg, !loader_options.cameras.is_empty())?;
+    memory_plan(
+        config,
+        &dataset,
+        &loader_options,
+        &shape,
+        &model_cfg,
+        &trained,
+    )
 }
 
 /// Runs (or resumes) training as the config says.
@@ -261,6 +313,18 @@ pub fn train(
     let probe = ValidationLoader::new(&dataset, &loader_options, Some(0), device)?;
     let shape = probe.shape().clone();
     let model_cfg = model_config(config, &shape)?;
+    let trained = plan::trained_parts(config, &model_cfg, !loader_options.cameras.is_empty())?;
+    let memory = memory_plan(
+        config,
+        &dataset,
+        &loader_options,
+        &shape,
+        &model_cfg,
+        &trained,
+    )?;
+    on_event(Event::Plan(&memory));
+    // The run's peak from here (the probes had their own).
+    CountingAlloc::reset_peak();
     let model = QuoVla::new(model_cfg, config.seed, device)?;
     let tokenizer = tokenizer(config)?;
     let format = prompt_format(config);
@@ -281,40 +345,15 @@ pub fn train(
             let mut rngs = BTreeMap::new();
             rngs.insert("flow".to_string(), Rng::derive(config.seed, "flow"));
             (
-                AdamW::new(&params, adam_options.clone())?,
+                AdamW::with_frozen(&params, adam_options.clone(), &trained.frozen)?,
                 rngs,
                 LoaderState::default(),
                 0,
             )
         }
     };
-    let mut frozen = Vec::new();
-    let names_under = |prefix: &str| -> Vec<String> {
-        params
-            .iter()
-            .filter(|(name, _)| name.starts_with(prefix))
-            .map(|(name, _)| name.clone())
-            .collect()
-    };
-    for prefix in &config.freeze {
-        let names = names_under(prefix);
-        if names.is_empty() {
-            return Err(Error::Options(format!(
-                "freeze: {prefix:?} matches no parameter of this model"
-            )));
-        }
-        frozen.extend(names);
-    }
-    if loader_options.cameras.is_empty() {
-        // `cameras = []` (state and prompt only): the vision tower and the projector have no
-        // path to the loss, and AdamW refuses a parameter without a gradient.
-        // (AdamW keeps the frozen names as a set: one also listed in `freeze` is harmless.)
-        frozen.extend(IMAGE_ONLY_PARAMS.iter().flat_map(|p| names_under(p)));
-    }
-    // π0.5's last VLM layer after its keys/values and the final norm feed nothing the
-    // expert reads (DESIGN §15): no gradient reaches them.
-    frozen.extend(model.config().unreached_by_actions());
-    optimizer.freeze(frozen)?;
+    optimizer.freeze(trained.frozen.clone())?;
+    let vlm_frozen = trained.vlm_frozen;
     let mut loader = TrainLoader::new(&dataset, loader_options.clone(), loader_state, device)?;
     let schedule = Schedule::new(&config.optimizer, &config.schedule);
     let total = options
@@ -351,11 +390,14 @@ pub fn train(
         max_token_len: model.config().max_token_len,
         checkpoint: None,
         seconds: 0.0,
+        plan: memory,
+        peak_heap_bytes: None,
     };
     while step < total {
         let t0 = Instant::now();
         let batch = loader.next_batch()?;
-        let input = model_input(&batch, &model, &tokenizer, format, &shape)?;
+        let mut input = model_input(&batch, &model, &tokenizer, format, &shape)?;
+        input.vlm_frozen = vlm_frozen;
         let flow_rng = rngs
             .get_mut("flow")
             .ok_or_else(|| Error::Options("no flow RNG".into()))?;
@@ -367,21 +409,24 @@ pub fn train(
             .loss
             .backward()
             .ctx(|| format!("backward at step {}", step + 1))?;
+        // The graph (every activation) goes before the optimizer step, not after it.
+        let metrics = out.metrics;
+        drop(out);
         let t3 = Instant::now();
         let lr = schedule.lr(step);
         let stats = optimizer.step(&params, &grads, lr)?;
         let t4 = Instant::now();
         step += 1;
-        if !out.metrics.objective.loss.is_finite() {
+        if !metrics.objective.loss.is_finite() {
             return Err(Error::Options(format!(
                 "the loss is {} at step {step}",
-                out.metrics.objective.loss
+                metrics.objective.loss
             )));
         }
         let secs = (t4 - t0).as_secs_f64();
         let record = StepRecord {
             step,
-            metrics: out.metrics,
+            metrics,
             lr,
             grad_norm: stats.grad_norm,
             samples_per_s: batch.len() as f64 / secs.max(1e-9),
@@ -454,6 +499,7 @@ pub fn train(
     }
     summary.steps = step;
     summary.seconds = started.elapsed().as_secs_f64();
+    summary.peak_heap_bytes = CountingAlloc::installed().then(CountingAlloc::peak);
     Ok(summary)
 }
 

@@ -191,6 +191,48 @@ fn frozen_parameters_stay_put_and_the_state_conditions_the_expert() {
 }
 
 #[test]
+fn a_frozen_vlm_stays_put_the_rest_trains_and_a_resumed_run_is_the_same() {
+    let scratch = TempDir::new("train-frozen-vlm");
+    let root = scratch.path();
+    let data = chunks(root);
+    let extra = "freeze = [\"vlm\"]\n";
+    let straight = config(root, &data, "straight", extra);
+    quovla_ok(&["train", "--config", &s(&straight), "--quiet"]);
+    let (a, b) = (
+        checkpoint_weights(&root.join("straight"), "step-000002"),
+        checkpoint_weights(&root.join("straight"), "step-000004"),
+    );
+    let vlm: Vec<&String> = a
+        .keys()
+        .filter(|k| k.starts_with("paligemma_with_expert.paligemma."))
+        .collect();
+    assert!(vlm.len() > 10);
+    for name in vlm {
+        assert!(
+            same_values(&a[name], &b[name]),
+            "{name} moved although frozen"
+        );
+    }
+    for name in [
+        "action_in_proj.weight",
+        "paligemma_with_expert.gemma_expert.model.layers.0.self_attn.q_proj.weight",
+    ] {
+        assert!(!same_values(&a[name], &b[name]), "{name} did not train");
+    }
+    let split = config(root, &data, "split", extra);
+    quovla_ok(&["train", "--config", &s(&split), "--quiet", "--stop-at", "2"]);
+    quovla_ok(&["train", "--config", &s(&split), "--quiet", "--resume"]);
+    for file in ["model.safetensors", "optimizer.safetensors", "state.json"] {
+        let a = std::fs::read(root.join("straight/checkpoints/step-000004").join(file)).unwrap();
+        let b = std::fs::read(root.join("split/checkpoints/step-000004").join(file)).unwrap();
+        assert!(
+            a == b,
+            "{file} differs between the uninterrupted and the resumed run"
+        );
+    }
+}
+
+#[test]
 fn a_run_without_cameras_trains_everything_else_and_the_demo_switches_sample() {
     let scratch = TempDir::new("train-nocam");
     let root = scratch.path();
@@ -535,4 +577,149 @@ fn a_run_without_validation_trains_with_one_warning_and_cut_prompts_are_reported
     let longest = summary["longest_prompt_tokens"].as_u64().unwrap();
     assert!(longest > 8);
     assert!(err.contains(&format!("the longest has {longest}")), "{err}");
+}
+
+/// The plan's CPU total from the summary JSON: weights + gradients + optimizer state of every
+/// part, the activations at the batch, the loader and the baseline.
+fn planned_total(plan: &serde_json::Value) -> f64 {
+    let n = |v: &serde_json::Value| v.as_f64().unwrap();
+    let parts: f64 = plan["parts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| n(&p["weight_bytes"]) + n(&p["grad_bytes"]) + n(&p["optimizer_bytes"]))
+        .sum();
+    let a = &plan["activations"];
+    let b = n(&plan["batch_size"]);
+    parts
+        + n(&a["fixed_bytes"])
+        + b * n(&a["per_sample_bytes"])
+        + n(&plan["loader_bytes"])
+        + n(&plan["baseline_bytes"])
+}
+
+#[test]
+fn the_memory_plan_is_within_15_percent_of_the_measured_peak() {
+    let scratch = TempDir::new("train-plan");
+    let root = scratch.path();
+    let data = chunks(root);
+    // tiny at batch 4, and a mid-size footprint: batch 16 with 4-pixel patches (256 image
+    // tokens per camera instead of 64), about 30× the activations.
+    for (run, extra, batch) in [("tiny", "", 4), ("mid", "patch_size = 4\n", 16)] {
+        let cfg = config(root, &data, run, extra);
+        let text = std::fs::read_to_string(&cfg).unwrap();
+        std::fs::write(
+            &cfg,
+            text.replace("batch_size = 4", &format!("batch_size = {batch}")),
+        )
+        .unwrap();
+        let out = quovla_ok(&["train", "--config", &s(&cfg), "--json", "--stop-at", "2"]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("memory plan: preset tiny"), "{err}");
+        let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let planned = planned_total(&summary["plan"]);
+        let measured = summary["peak_heap_bytes"].as_f64().unwrap();
+        let off = (planned - measured).abs() / measured;
+        eprintln!(
+            "{run}: planned {planned:.0} B, measured peak {measured:.0} B ({:.1} %)",
+            off * 100.0
+        );
+        assert!(
+            off <= 0.15,
+            "{run}: planned {planned} vs measured {measured}"
+        );
+        // `--plan` alone prints the same plan and trains nothing.
+        let out = quovla_ok(&[
+            "train",
+            "--config",
+            &s(&cfg),
+            "--plan",
+            "--gpu-memory",
+            "80GiB",
+        ]);
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(text.contains("fits 80.0 GiB: batch up to"), "{text}");
+    }
+    let cfg = config(root, &data, "bad", "");
+    let out = quovla(&[
+        "train",
+        "--config",
+        &s(&cfg),
+        "--plan",
+        "--gpu-memory",
+        "lots",
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--gpu-memory"));
+}
+
+#[test]
+fn lora_trains_only_the_adapters_of_the_vlm_resumes_and_samples_merged() {
+    let scratch = TempDir::new("train-lora");
+    let root = scratch.path();
+    let data = chunks(root);
+    let extra = "[lora]\nrank = 4\n";
+    // `config` writes its own tables after `extra`: put [lora] last.
+    let with_lora = |run: &str| {
+        let cfg = config(root, &data, run, "");
+        let text = std::fs::read_to_string(&cfg).unwrap();
+        std::fs::write(&cfg, format!("{text}{extra}")).unwrap();
+        cfg
+    };
+    let straight = with_lora("straight");
+    quovla_ok(&["train", "--config", &s(&straight), "--quiet"]);
+    let (a, b) = (
+        checkpoint_weights(&root.join("straight"), "step-000002"),
+        checkpoint_weights(&root.join("straight"), "step-000004"),
+    );
+    let lm = "paligemma_with_expert.paligemma.model.language_model.layers.0";
+    // tiny has 2 layers; the last one's q, o and MLP adapters feed nothing the actions see.
+    let unreached = |name: &str| {
+        name.contains(".language_model.layers.1.")
+            && !name.contains(".k_proj.")
+            && !name.contains(".v_proj.")
+    };
+    for name in a
+        .keys()
+        .filter(|k| k.starts_with("paligemma_with_expert.paligemma."))
+    {
+        let moved = !same_values(&a[name], &b[name]);
+        let trains = name.contains(".lora_") && !unreached(name);
+        assert_eq!(moved, trains, "{name}");
+    }
+    assert!(a.contains_key(&format!("{lm}.self_attn.q_proj.lora_B.weight")));
+    assert!(!same_values(
+        &a["action_in_proj.weight"],
+        &b["action_in_proj.weight"]
+    ));
+    let split = with_lora("split");
+    quovla_ok(&["train", "--config", &s(&split), "--quiet", "--stop-at", "2"]);
+    quovla_ok(&["train", "--config", &s(&split), "--quiet", "--resume"]);
+    for file in ["model.safetensors", "optimizer.safetensors", "state.json"] {
+        let a = std::fs::read(root.join("straight/checkpoints/step-000004").join(file)).unwrap();
+        let b = std::fs::read(root.join("split/checkpoints/step-000004").join(file)).unwrap();
+        assert!(
+            a == b,
+            "{file} differs between the uninterrupted and the resumed run"
+        );
+    }
+    // The optimizer keeps no moments for the frozen base.
+    let opt = candle_core::safetensors::load(
+        root.join("straight/checkpoints/step-000004/optimizer.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    assert!(opt.contains_key(&format!("m.{lm}.self_attn.q_proj.lora_A.weight")));
+    assert!(!opt.contains_key(&format!("m.{lm}.self_attn.q_proj.weight")));
+    // Sampling loads the checkpoint with the adapters merged into the weights.
+    let out = quovla_ok(&[
+        "sample",
+        "--checkpoint",
+        &s(&root.join("straight")),
+        "--dataset",
+        &s(&data),
+        "--json",
+    ]);
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(doc["mse"].as_f64().unwrap().is_finite());
 }

@@ -170,10 +170,33 @@ fn compare_stats_json(
         let range = |d: usize| {
             (s.max.get(d).copied().unwrap_or(0.0) - s.min.get(d).copied().unwrap_or(0.0)).abs()
         };
-        let moments = first_difference(entry, &want, |stat, _, (a, b)| {
+        // LeRobot before 0.4 and its v2.1 → v3.0 converter write no quantiles: a warning, as
+        // openpi's quantile normalization (and `chunk --stats stored`) needs them.
+        let missing_quantiles: Vec<&str> = want
+            .as_object()
+            .into_iter()
+            .flat_map(|w| w.keys())
+            .filter(|k| k.starts_with('q') && entry.get(k.as_str()).is_none())
+            .map(String::as_str)
+            .collect();
+        let mut want_present = want.clone();
+        if let Some(w) = want_present.as_object_mut() {
+            w.retain(|k, _| !missing_quantiles.contains(&k.as_str()));
+        }
+        if !missing_quantiles.is_empty() {
+            f.warn(
+                Check::Stats,
+                At::feature(key),
+                format!(
+                    "meta/stats.json has no {} for {key}{origin} (LeRobot before 0.4 and its v2.1 converter write none); `quovla stats` computes them, quantile normalization needs them",
+                    missing_quantiles.join("/")
+                ),
+            );
+        }
+        let moments = first_difference(entry, &want_present, |stat, _, (a, b)| {
             stat.starts_with('q') || (a - b).abs() <= FOREIGN_MOMENT_TOLERANCE * b.abs().max(1.0)
         });
-        let quantiles = first_difference(entry, &want, |stat, d, (a, b)| {
+        let quantiles = first_difference(entry, &want_present, |stat, d, (a, b)| {
             !stat.starts_with('q')
                 || (a - b).abs() <= FOREIGN_QUANTILE_TOLERANCE * range(d).max(1e-12)
         });

@@ -143,3 +143,12 @@ pub fn entries(dir: &Path) -> Vec<String> {
     v.sort();
     v
 }
+
+/// A copy of the dataset (or any folder) at `from`, file by file.
+pub fn copy_dir(from: &Path, to: &Path) {
+    for f in list_files(from) {
+        let dst = to.join(&f);
+        std::fs::create_dir_all(dst.parent().expect("parent")).expect("mkdir");
+        std::fs::copy(from.join(&f), dst).expect("copy");
+    }
+}

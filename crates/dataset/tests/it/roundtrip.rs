@@ -500,14 +500,6 @@ fn open_and_read_all(root: &std::path::Path) -> Result<usize> {
     Ok(frames)
 }
 
-fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
-    for f in list_files(from) {
-        let dst = to.join(&f);
-        std::fs::create_dir_all(dst.parent().expect("parent")).expect("mkdir");
-        std::fs::copy(from.join(&f), dst).expect("copy");
-    }
-}
-
 /// A killed process runs no destructor: all it leaves is the `.tmp-*` folder beside the
 /// target, never anything at the target.
 #[test]

@@ -100,6 +100,35 @@ fn lerobots_own_dataset_has_no_errors_and_warns_about_estimated_quantiles() {
 }
 
 #[test]
+fn stats_without_quantiles_as_lerobots_v21_converter_writes_are_a_warning() {
+    let tmp = TempDir::new("validate-noquantiles");
+    let root = tmp.path().join("ds");
+    copy_dir(
+        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot_v30_images"),
+        &root,
+    );
+    edit_json(&root.join("meta/stats.json"), |v| {
+        for entry in v.as_object_mut().unwrap().values_mut() {
+            entry
+                .as_object_mut()
+                .unwrap()
+                .retain(|k, _| !k.starts_with('q'));
+        }
+    });
+    let r = check(&root);
+    assert_eq!(r.errors, 0, "{:#?}", r.findings);
+    assert!(
+        r.of_check(Check::Stats)
+            .any(|f| f.feature.as_deref() == Some(STATE_KEY)
+                && f.severity == Severity::Warning
+                && f.message.contains("has no q01/")
+                && f.message.contains("quovla stats")),
+        "{:#?}",
+        r.findings
+    );
+}
+
+#[test]
 fn nan_in_state_is_found() {
     let tmp = TempDir::new("validate-nan");
     let root = small(&tmp);

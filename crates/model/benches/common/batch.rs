@@ -48,6 +48,7 @@ pub fn batch(
             },
             actions,
             real_action_dims: 7,
+            vlm_frozen: false,
         },
         flow,
     ))

@@ -63,6 +63,7 @@ fn batch(model: &QuoVla, b: usize, seed: u64) -> (TrainInput, FlowNoise) {
             },
             actions,
             real_action_dims: 7,
+            vlm_frozen: false,
         },
         flow,
     )
@@ -503,4 +504,90 @@ fn the_standard_ste_changes_the_vlm_update_direction_not_only_its_scale() {
     };
     let d = max_abs_diff(&direction(Ste::Gated), &direction(Ste::Standard));
     assert!(d > 1e-4, "the directions differ by {d}");
+}
+
+/// `vlm_frozen`: the same loss bit for bit, no gradient reaches any VLM parameter, and every
+/// other parameter gets the gradient it gets with the VLM on the graph.
+#[test]
+fn a_frozen_vlm_gets_no_gradient_and_the_rest_the_same() {
+    let model = perturbed(ModelConfig::tiny());
+    let objective = ObjectiveConfig::default();
+    let (mut input, flow) = batch(&model, 2, 3);
+    let on_graph = model.loss(&input, &flow, &objective).unwrap();
+    let all = on_graph.loss.backward().unwrap();
+    input.vlm_frozen = true;
+    let frozen = model.loss(&input, &flow, &objective).unwrap();
+    assert_eq!(
+        on_graph.metrics.objective.loss.to_bits(),
+        frozen.metrics.objective.loss.to_bits()
+    );
+    let grads = frozen.loss.backward().unwrap();
+    let values = |g: &Tensor| g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let (mut vlm, mut trained) = (0, 0);
+    for (name, var) in model.params().vars() {
+        let g = grads.get(var.as_tensor());
+        if name.starts_with("paligemma_with_expert.paligemma.") {
+            assert!(g.is_none(), "{name} got a gradient with the VLM frozen");
+            vlm += 1;
+            continue;
+        }
+        let (Some(g), Some(want)) = (g, all.get(var.as_tensor())) else {
+            panic!("{name}: no gradient with the VLM frozen");
+        };
+        let (g, want) = (values(g), values(want));
+        let scale = want.iter().fold(0f32, |m, x| m.max(x.abs())).max(1e-12);
+        let worst = g
+            .iter()
+            .zip(&want)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(worst <= 1e-5 * scale, "{name}: {worst} of {scale}");
+        trained += 1;
+    }
+    assert!(vlm > 0 && trained > 0);
+}
+
+/// LoRA: the adapters and everything outside the VLM get gradients, the adapted base weights
+/// none (they enter as constants); merging the adapters into the weights changes the loss
+/// only by rounding.
+#[test]
+fn lora_adapters_train_the_base_stays_and_merging_keeps_the_outputs() {
+    let mut config = ModelConfig::tiny();
+    config.lora = Some(quovla_model::config::LoraConfig {
+        rank: 4,
+        alpha: 8.0,
+    });
+    // Perturbed: B starts at zero in a fresh model; here every adapter already acts.
+    let model = perturbed(config);
+    let objective = ObjectiveConfig::default();
+    let (input, flow) = batch(&model, 2, 5);
+    let out = model.loss(&input, &flow, &objective).unwrap();
+    let grads = out.loss.backward().unwrap();
+    let unreached = model.config().unreached_by_actions();
+    let (mut adapters, mut bases) = (0, 0);
+    for (name, var) in model.params().vars() {
+        let g = grads.get(var.as_tensor());
+        let adapted_base = name.contains(".language_model.layers.")
+            && quovla_model::config::LORA_TARGETS
+                .iter()
+                .any(|t| name.ends_with(&format!("{t}.weight")));
+        if adapted_base {
+            assert!(g.is_none(), "{name}: an adapted base weight got a gradient");
+            bases += 1;
+        } else if name.contains(".lora_") && !unreached.contains(&name) {
+            let g = g.unwrap_or_else(|| panic!("{name}: no gradient"));
+            let v = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert!(v.iter().any(|&x| x != 0.0), "{name}: zero gradient");
+            adapters += 1;
+        }
+    }
+    // tiny: 2 layers × 7 projections, an A and a B each; the last layer's q, o and MLP
+    // adapters feed nothing (as their base weights).
+    assert_eq!(bases, 14);
+    assert_eq!(adapters, 2 * 14 - 2 * 5);
+    let merged = model.merged_lora().unwrap();
+    assert!(merged.config().lora.is_none());
+    assert!(!merged.params().names().any(|n| n.contains(".lora_")));
+    let again = merged.loss(&input, &flow, &objective).unwrap();
+    let (a, b) = (out.metrics.objective.loss, again.metrics.objective.loss);
+    assert!((a - b).abs() <= 1e-5 * a.abs().max(1.0), "{a} vs {b}");
 }
