@@ -16,7 +16,7 @@ LEROBOT21_VENV ?= .venv-lerobot21
 PYTHON := $(VENV)/bin/python
 FIXTURES := fixtures
 
-.PHONY: all build test rust-test peer-test pi05-test video-test report-test report-screenshot pi05-venv lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench sim sim-quick sim-test sim-venv lerobot21-test lerobot21-venv
+.PHONY: all build test cuda-check rust-test peer-test pi05-test video-test report-test report-screenshot pi05-venv lint fmt demo convert validate chunk train sample serve venv openpi-venv fixtures bench sim sim-quick sim-test sim-venv lerobot21-test lerobot21-venv
 OUT ?= out
 QUOVLA := $${CARGO_TARGET_DIR:-target}/release/quovla
 
@@ -62,11 +62,17 @@ serve: build
 	$(QUOVLA) serve --checkpoint $(OUT)/demo-run
 
 ## Everything CI checks: formatting, lints, Rust tests, and the peer tests against Python readers/writers.
-test: lint rust-test peer-test pi05-test video-test lerobot21-test report-test sim-test
+test: lint cuda-check rust-test peer-test pi05-test video-test lerobot21-test report-test sim-test
 
 lint:
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+## The CUDA build (`--features cuda`) linted on a machine without a GPU: nvcc and the CUDA
+## headers from NVIDIA's PyPI wheels in a folder of their own (tools/cuda_requirements.txt, 0.3 GB),
+## kernels for compute capability 9.0 (H100/H200); DESIGN §21.
+cuda-check:
+	CARGO=$(CARGO) bash tools/cuda_check.sh
 
 ## The venv first: the Rust tests' numpy and pyarrow checks run with its python (they fail
 ## under CI, where `CI` is set, when it or the shared samples are missing; crates/testkit).

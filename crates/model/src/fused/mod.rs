@@ -36,6 +36,8 @@ mod rows;
 mod softmax;
 mod straight_through;
 
+use std::cell::Cell;
+
 use candle_core::{DType, Tensor};
 
 pub use attention::attention;
@@ -50,9 +52,47 @@ pub use rope::apply_rope;
 pub use softmax::softmax_last;
 pub use straight_through::straight_through;
 
-/// Whether `x` takes the fused path: f32 on the CPU.
+/// Whether `x` takes the fused path: f32 on the CPU, outside [`composed_only`].
 pub fn applies(x: &Tensor) -> bool {
-    x.device().is_cpu() && x.dtype() == DType::F32
+    x.device().is_cpu() && x.dtype() == DType::F32 && !COMPOSED_ONLY.with(Cell::get)
+}
+
+thread_local! {
+    /// Set inside [`composed_only`] on this thread.
+    static COMPOSED_ONLY: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs `f` as if on a device without fused kernels (CUDA, where candle's custom ops have
+/// only their CPU half): every dispatcher in [`crate::ops`] takes its composed form, and a
+/// fused kernel that runs anyway, because some call site reached it without asking
+/// [`applies`], fails with an error naming it instead of computing.
+///
+/// This is how a machine without a GPU proves the CUDA build trains at all (the model's
+/// `device_paths` test runs a whole training step in here); it also leaves the fused kernels
+/// out when one is suspected. Per thread: the dispatch happens on the thread that builds the
+/// graph, so work that `f` hands to other threads is not covered.
+pub fn composed_only<R>(f: impl FnOnce() -> R) -> R {
+    /// Restores the previous state, also when `f` panics.
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            COMPOSED_ONLY.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(COMPOSED_ONLY.with(|c| c.replace(true)));
+    f()
+}
+
+/// Inside [`composed_only`]: the error of a fused kernel that ran anyway. Every kernel reads
+/// its f32 inputs through `rows::slice`, which asks this first.
+fn refuse_inside_composed_only(op: &str) -> candle_core::Result<()> {
+    if COMPOSED_ONLY.with(Cell::get) {
+        candle_core::bail!(
+            "{op}: a fused CPU kernel ran inside fused::composed_only — its call site does not \
+             check fused::applies, so this op has no composed form for CUDA"
+        );
+    }
+    Ok(())
 }
 
 /// The error of an op whose saved activations sit behind a poisoned lock.

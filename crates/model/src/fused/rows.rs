@@ -20,8 +20,11 @@ pub(super) fn zeroed(n: usize) -> Vec<f32> {
     v
 }
 
-/// The contiguous f32 slice a layout describes, or an error naming the op.
+/// The contiguous f32 slice a layout describes, or an error naming the op; every kernel's
+/// inputs come through here, so it is also where [`super::composed_only`] stops a kernel that
+/// should not have run.
 pub(super) fn slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+    super::refuse_inside_composed_only(op)?;
     let data = storage.as_slice::<f32>()?;
     match layout.contiguous_offsets() {
         Some((start, end)) => Ok(&data[start..end]),
