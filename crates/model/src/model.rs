@@ -51,6 +51,9 @@ pub struct Prefix {
     /// `quovla.state_proj · state`, `[B, expert width]`, for a model with
     /// [`ModelConfig::state_cond`].
     pub state_cond: Option<Tensor>,
+    /// The VLM is frozen ([`Prefix::vlm_detached`]): its outputs are off the graph, and the
+    /// quotient route reads its layers' norms and projections as constants.
+    pub vlm_frozen: bool,
 }
 
 impl Prefix {
@@ -100,6 +103,7 @@ impl Prefix {
                 .iter()
                 .map(|(k, v)| (k.detach(), v.detach()))
                 .collect(),
+            vlm_frozen: true,
             ..self.clone()
         }
     }
@@ -482,6 +486,7 @@ impl QuoVla {
             valid,
             positions,
             state_cond,
+            vlm_frozen: false,
         };
         let mask = prefix.key_mask(0, &self.device)?;
         let out = self.vlm_decoder_layers(&x, &prefix.positions, &mask)?;
@@ -537,32 +542,47 @@ impl QuoVla {
 
     /// VLM layer `l`'s input norm and key/value projections of `x`: `(normed x, keys with
     /// RoPE, values)`.
+    /// `frozen`: the layer's weights enter as constants (a frozen VLM's layer on the quotient
+    /// route gets no gradient).
     fn vlm_layer_kv(
         &self,
         x: &Tensor,
         l: &str,
         g: &GemmaConfig,
-        cos: &Tensor,
-        sin: &Tensor,
+        (cos, sin): (&Tensor, &Tensor),
+        frozen: bool,
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let eps = self.config.rms_eps;
-        let h = ops::gemma_rms_norm(x, self.p(&format!("{l}.input_layernorm.weight"))?, eps)?;
-        let (k, v) = self.kv_projection(&h, &format!("{l}.self_attn"), g.kv_heads, cos, sin)?;
+        let norm = self.p(&format!("{l}.input_layernorm.weight"))?;
+        let norm = if frozen { norm.detach() } else { norm.clone() };
+        let h = ops::gemma_rms_norm(x, &norm, eps)?;
+        let (k, v) = self.kv_projection(
+            &h,
+            &format!("{l}.self_attn"),
+            g.kv_heads,
+            (cos, sin),
+            frozen,
+        )?;
         Ok((h, k, v))
     }
 
-    /// `h`'s keys (with RoPE) and values by the `{p}.k_proj` and `{p}.v_proj` matrices.
+    /// `h`'s keys (with RoPE) and values by the `{p}.k_proj` and `{p}.v_proj` matrices
+    /// (`frozen`: as constants).
     fn kv_projection(
         &self,
         h: &Tensor,
         p: &str,
         kv_heads: usize,
-        cos: &Tensor,
-        sin: &Tensor,
+        (cos, sin): (&Tensor, &Tensor),
+        frozen: bool,
     ) -> Result<(Tensor, Tensor)> {
-        let k = ops::split_heads(&self.lin(h, &format!("{p}.k_proj"), false)?, kv_heads)?;
-        let k = ops::apply_rope(&k, cos, sin)?;
-        let v = ops::split_heads(&self.lin(h, &format!("{p}.v_proj"), false)?, kv_heads)?;
+        let project = |name: &str| -> Result<Tensor> {
+            let w = self.weight(&format!("{p}.{name}"))?;
+            let w = if frozen { w.detach() } else { w };
+            Ok(ops::split_heads(&ops::linear(h, &w, None)?, kv_heads)?)
+        };
+        let k = ops::apply_rope(&project("k_proj")?, cos, sin)?;
+        let v = project("v_proj")?;
         Ok((k, v))
     }
 
@@ -577,7 +597,7 @@ impl QuoVla {
         mask: &Tensor,
     ) -> Result<(Tensor, Tensor, Tensor)> {
         let eps = self.config.rms_eps;
-        let (h, k, v) = self.vlm_layer_kv(x, l, g, cos, sin)?;
+        let (h, k, v) = self.vlm_layer_kv(x, l, g, (cos, sin), false)?;
         let q = ops::apply_rope(
             &ops::split_heads(
                 &self.lin(&h, &format!("{l}.self_attn.q_proj"), false)?,
@@ -674,8 +694,13 @@ impl QuoVla {
                 for (i, x) in prefix.layer_inputs.iter().enumerate() {
                     let (x_tilde, stats) = self.quotient_block(prefix, x)?;
                     error += stats.relative_error;
-                    let (_, k, v) =
-                        self.vlm_layer_kv(&x_tilde, &format!("{LM}.layers.{i}"), g, &cos, &sin)?;
+                    let (_, k, v) = self.vlm_layer_kv(
+                        &x_tilde,
+                        &format!("{LM}.layers.{i}"),
+                        g,
+                        (&cos, &sin),
+                        prefix.vlm_frozen,
+                    )?;
                     kv.push((k, v));
                 }
                 error /= e.layers.max(1) as f32;
@@ -685,7 +710,7 @@ impl QuoVla {
                 error = stats.relative_error;
                 for i in 0..e.layers {
                     let p = format!("quovla.expert_prefix.layers.{i}");
-                    kv.push(self.kv_projection(&h_tilde, &p, e.kv_heads, &cos, &sin)?);
+                    kv.push(self.kv_projection(&h_tilde, &p, e.kv_heads, (&cos, &sin), false)?);
                 }
             }
         }

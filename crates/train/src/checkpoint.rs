@@ -652,7 +652,12 @@ mod tests {
             .load_optimizer(&other, AdamWOptions::default())
             .unwrap_err()
             .to_string();
-        assert!(e.contains(OPTIMIZER_FILE) && e.contains("m.c"), "{e}");
+        // `c` has no moments (as a parameter frozen when the state was saved would not);
+        // the file's tensors for parameters the model lacks are the error.
+        assert!(
+            e.contains(OPTIMIZER_FILE) && e.contains("belongs to no parameter"),
+            "{e}"
+        );
         std::fs::remove_dir_all(&r.out).unwrap();
     }
 }

@@ -58,7 +58,10 @@ impl CountingAlloc {
 
     fn add(size: usize) {
         let now = LIVE.fetch_add(size as u64, Ordering::Relaxed) + size as u64;
-        PEAK.fetch_max(now, Ordering::Relaxed);
+        // A read first: the peak's cache line is written only when it moves.
+        if now > PEAK.load(Ordering::Relaxed) {
+            PEAK.fetch_max(now, Ordering::Relaxed);
+        }
     }
 
     fn sub(size: usize) {
