@@ -940,9 +940,11 @@ impl QuoVla {
         noise: &Tensor,
         steps: usize,
     ) -> Result<Tensor> {
-        let prefix = self.prefix(input)?;
-        let (ctx, _) = self.quantized_context(&prefix)?;
-        let ctx = ctx.detached();
+        // The prefix's graph (every VLM activation) is dropped before the Euler steps.
+        let ctx = {
+            let prefix = self.prefix(input)?;
+            self.quantized_context(&prefix)?.0.detached()
+        };
         let b = noise.dim(0)?;
         euler_integrate(noise, steps, |x, tau| {
             Ok(self.velocity(&ctx, x, &vec![tau; b])?.detach())

@@ -415,6 +415,9 @@ pub fn train(
         let t3 = Instant::now();
         let lr = schedule.lr(step);
         let stats = optimizer.step(&params, &grads, lr)?;
+        // The gradient store holds more than the parameters' gradients: gone before a
+        // validation pass or a checkpoint allocates.
+        drop(grads);
         let t4 = Instant::now();
         step += 1;
         if !metrics.objective.loss.is_finite() {
@@ -622,8 +625,9 @@ pub fn validate(
         let batch = batch?;
         let input = model_input(&batch, model, tokenizer, prompt_format(config), shape)?;
         let flow = FlowNoise::draw(&mut rng, batch.len(), shape.horizon, shape.max_dim, device)?;
-        let out = model.loss(&input, &flow, &objective)?;
-        flow_sum += f64::from(out.metrics.objective.l_q);
+        // Only the number: the loss's graph goes before sampling allocates its own.
+        let l_q = model.loss(&input, &flow, &objective)?.metrics.objective.l_q;
+        flow_sum += f64::from(l_q);
         let noise =
             FlowNoise::draw(&mut rng, batch.len(), shape.horizon, shape.max_dim, device)?.noise;
         let sampled = model.sample_actions(&input.prefix, &noise, config.sample_steps)?;
