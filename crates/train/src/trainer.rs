@@ -277,19 +277,39 @@ pub fn memory_plan(
 pub fn plan_only(config: &TrainConfig) -> Result<MemoryPlan> {
     config.validate()?;
     let dataset = ChunkDataset::open(&config.dataset)?;
-    let loader_options = LoaderOptions::from_config(config, dataset.info())?;
-    let probe = ValidationLoader::new(&dataset, &loader_options, Some(0), &Device::Cpu)?;
-    let shape = probe.shape().clone();
-    let model_cfg = model_config(config, &shape)?;
-    let trained = plan::trained_parts(config, &model_cfg, !loader_options.cameras.is_empty())?;
+    let run = RunShape::of(config, &dataset, &Device::Cpu)?;
     memory_plan(
         config,
         &dataset,
-        &loader_options,
-        &shape,
-        &model_cfg,
-        &trained,
+        &run.loader_options,
+        &run.shape,
+        &run.model_cfg,
+        &run.trained,
     )
+}
+
+/// What a run of a config on a dataset is made of, before any model exists.
+struct RunShape {
+    loader_options: LoaderOptions,
+    shape: DataShape,
+    model_cfg: ModelConfig,
+    trained: Trained,
+}
+
+impl RunShape {
+    fn of(config: &TrainConfig, dataset: &ChunkDataset, device: &Device) -> Result<RunShape> {
+        let loader_options = LoaderOptions::from_config(config, dataset.info())?;
+        let probe = ValidationLoader::new(dataset, &loader_options, Some(0), device)?;
+        let shape = probe.shape().clone();
+        let model_cfg = model_config(config, &shape)?;
+        let trained = plan::trained_parts(config, &model_cfg, !loader_options.cameras.is_empty())?;
+        Ok(RunShape {
+            loader_options,
+            shape,
+            model_cfg,
+            trained,
+        })
+    }
 }
 
 /// Runs (or resumes) training as the config says.
@@ -302,7 +322,6 @@ pub fn train(
     let started = Instant::now();
     let device = &options.device;
     let dataset = ChunkDataset::open(&config.dataset)?;
-    let loader_options = LoaderOptions::from_config(config, dataset.info())?;
     let norm_stats_path = checkpoint::dataset_norm_stats(&dataset);
     let resume_from = if options.resume {
         Checkpoint::latest(&config.output)?
@@ -310,10 +329,12 @@ pub fn train(
         None
     };
 
-    let probe = ValidationLoader::new(&dataset, &loader_options, Some(0), device)?;
-    let shape = probe.shape().clone();
-    let model_cfg = model_config(config, &shape)?;
-    let trained = plan::trained_parts(config, &model_cfg, !loader_options.cameras.is_empty())?;
+    let RunShape {
+        loader_options,
+        shape,
+        model_cfg,
+        trained,
+    } = RunShape::of(config, &dataset, device)?;
     let memory = memory_plan(
         config,
         &dataset,

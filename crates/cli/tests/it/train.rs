@@ -61,14 +61,7 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
     assert!(root.join("split/checkpoints/step-000002").is_dir());
     assert!(!root.join("split/checkpoints/step-000004").exists());
     quovla_ok(&["train", "--config", &s(&split), "--quiet", "--resume"]);
-    for file in ["model.safetensors", "optimizer.safetensors", "state.json"] {
-        let a = std::fs::read(root.join("straight/checkpoints/step-000004").join(file)).unwrap();
-        let b = std::fs::read(root.join("split/checkpoints/step-000004").join(file)).unwrap();
-        assert!(
-            a == b,
-            "{file} differs between the uninterrupted and the resumed run"
-        );
-    }
+    assert_same_checkpoint(root, "straight", "split", "step-000004");
     // The per-step losses agree too (timings aside).
     let losses = |run: &str| -> Vec<(u64, f64)> {
         std::fs::read_to_string(root.join(run).join("metrics.jsonl"))
@@ -151,6 +144,17 @@ fn checkpoint_weights(
     .unwrap()
 }
 
+/// The checkpoint `step` of runs `a` and `b` under `root` holds the same bytes (weights,
+/// optimizer state, run state).
+fn assert_same_checkpoint(root: &Path, a: &str, b: &str, step: &str) {
+    for file in ["model.safetensors", "optimizer.safetensors", "state.json"] {
+        let read = |run: &str| {
+            std::fs::read(root.join(run).join("checkpoints").join(step).join(file)).unwrap()
+        };
+        assert!(read(a) == read(b), "{file} differs between {a} and {b}");
+    }
+}
+
 /// Whether two tensors hold the same f32 values, bit for bit.
 fn same_values(a: &candle_core::Tensor, b: &candle_core::Tensor) -> bool {
     a.flatten_all().unwrap().to_vec1::<f32>().unwrap()
@@ -222,14 +226,7 @@ fn a_frozen_vlm_stays_put_the_rest_trains_and_a_resumed_run_is_the_same() {
     let split = config(root, &data, "split", extra);
     quovla_ok(&["train", "--config", &s(&split), "--quiet", "--stop-at", "2"]);
     quovla_ok(&["train", "--config", &s(&split), "--quiet", "--resume"]);
-    for file in ["model.safetensors", "optimizer.safetensors", "state.json"] {
-        let a = std::fs::read(root.join("straight/checkpoints/step-000004").join(file)).unwrap();
-        let b = std::fs::read(root.join("split/checkpoints/step-000004").join(file)).unwrap();
-        assert!(
-            a == b,
-            "{file} differs between the uninterrupted and the resumed run"
-        );
-    }
+    assert_same_checkpoint(root, "straight", "split", "step-000004");
 }
 
 #[test]
@@ -695,14 +692,7 @@ fn lora_trains_only_the_adapters_of_the_vlm_resumes_and_samples_merged() {
     let split = with_lora("split");
     quovla_ok(&["train", "--config", &s(&split), "--quiet", "--stop-at", "2"]);
     quovla_ok(&["train", "--config", &s(&split), "--quiet", "--resume"]);
-    for file in ["model.safetensors", "optimizer.safetensors", "state.json"] {
-        let a = std::fs::read(root.join("straight/checkpoints/step-000004").join(file)).unwrap();
-        let b = std::fs::read(root.join("split/checkpoints/step-000004").join(file)).unwrap();
-        assert!(
-            a == b,
-            "{file} differs between the uninterrupted and the resumed run"
-        );
-    }
+    assert_same_checkpoint(root, "straight", "split", "step-000004");
     // The optimizer keeps no moments for the frozen base.
     let opt = candle_core::safetensors::load(
         root.join("straight/checkpoints/step-000004/optimizer.safetensors"),
