@@ -19,6 +19,7 @@ pub mod objective;
 pub mod ops;
 pub mod params;
 pub mod quotient;
+pub mod recompute;
 pub mod threads;
 pub mod tokenizer;
 pub mod weights;
@@ -26,10 +27,11 @@ pub mod weights;
 pub use config::{ModelConfig, ObjectiveConfig, QuotientConfig, QuotientRoute, RawRoute, Ste};
 pub use error::{ModelError, Result};
 pub use model::{
-    euler_integrate, ExpertContext, FlowNoise, Prefix, PrefixInput, QuoVla, StepMetrics,
+    euler_integrate, Execution, ExpertContext, FlowNoise, Prefix, PrefixInput, QuoVla, StepMetrics,
     StepOutput, TrainInput,
 };
 pub use params::Params;
+pub use recompute::Tape;
 
 /// The matrix-product ops' earlier home, kept as an alias of [`fused`] while other code still
 /// names it (`threads.rs`'s docs).

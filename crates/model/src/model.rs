@@ -1,7 +1,8 @@
 //! The QuoVLA model: SigLIP + Gemma prefix, the quotient block, the shared action expert,
 //! both branches of the objective, and sampling.
 
-use candle_core::{DType, Device, Tensor, D};
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Device, Tensor, Var, D};
 use serde::Serialize;
 
 use crate::config::{
@@ -12,6 +13,7 @@ use crate::objective::{self, ObjectiveMetrics};
 use crate::ops;
 use crate::params::Params;
 use crate::quotient::{self, QuotientStats};
+use crate::recompute::{Layer, LayerGraph, Tape};
 use crate::tokenizer::Tokens;
 use crate::Rng;
 
@@ -180,6 +182,9 @@ pub struct StepOutput {
     pub loss: Tensor,
     /// The numbers.
     pub metrics: StepMetrics,
+    /// The checkpointed layers ([`Execution::recompute_layers`]): [`QuoVla::gradients`]
+    /// runs them again in the backward pass. Empty without checkpointing.
+    pub tape: Tape,
 }
 
 /// The two branches' outputs for one batch.
@@ -197,6 +202,8 @@ pub struct Branches {
     pub u: Tensor,
     /// What the quotient block measured.
     pub quotient: QuotientStats,
+    /// The prefix's checkpointed layers (empty without checkpointing).
+    pub tape: Tape,
 }
 
 /// The flow-matching draws for one batch, made by the caller from its saved [`Rng`] so a
@@ -230,12 +237,23 @@ impl FlowNoise {
     }
 }
 
+/// How a model runs a step, apart from what it computes: not part of its config, so not of
+/// its checkpoint.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct Execution {
+    /// Activation checkpointing per vision-tower and VLM layer (see [`crate::recompute`]):
+    /// a training step keeps each layer's inputs and outputs only and runs the layer again
+    /// in the backward pass.
+    pub recompute_layers: bool,
+}
+
 /// The model: config and parameters.
 #[derive(Debug, Clone)]
 pub struct QuoVla {
     config: ModelConfig,
     params: Params,
     device: Device,
+    execution: Execution,
 }
 
 impl QuoVla {
@@ -247,7 +265,63 @@ impl QuoVla {
             config,
             params,
             device: device.clone(),
+            execution: Execution::default(),
         })
+    }
+
+    /// The same model running steps as `execution` says.
+    pub fn with_execution(mut self, execution: Execution) -> QuoVla {
+        self.execution = execution;
+        self
+    }
+
+    /// How steps run.
+    pub fn execution(&self) -> Execution {
+        self.execution
+    }
+
+    /// The gradients of a step's `loss`: its backward pass, then the checkpointed layers of
+    /// its `tape` run again (the loss's graph is dropped first, so the two never coexist).
+    /// What candle's `backward` returns for the parameters, with or without checkpointing.
+    pub fn gradients(&self, loss: Tensor, tape: Tape) -> Result<GradStore> {
+        let mut grads = loss.backward()?;
+        drop(loss);
+        if !tape.is_empty() {
+            let params: Vec<Var> = self.params.vars().into_iter().map(|(_, v)| v).collect();
+            tape.backward(&mut grads, &params, |layer, inputs| {
+                self.run_layer(layer, inputs)
+            })?;
+        }
+        Ok(grads)
+    }
+
+    /// One checkpointable layer's forward.
+    fn run_layer(&self, layer: &Layer, inputs: &[Tensor]) -> Result<Vec<Tensor>> {
+        let [x] = inputs else {
+            return Err(ModelError::Input(format!(
+                "a layer takes one input, {} given",
+                inputs.len()
+            )));
+        };
+        match layer {
+            Layer::Vision(i) => Ok(vec![self.vision_layer(x, *i)?]),
+            Layer::Vlm {
+                index,
+                cos,
+                sin,
+                mask,
+            } => {
+                let (next, k, v) = self.vlm_layer(
+                    x,
+                    &format!("{LM}.layers.{index}"),
+                    &self.config.vlm,
+                    cos,
+                    sin,
+                    mask,
+                )?;
+                Ok(vec![next, k, v])
+            }
+        }
     }
 
     /// The configuration.
@@ -319,7 +393,11 @@ impl QuoVla {
 
     /// SigLIP over `[N, 3, S, S]` images, then the projector: `[N, tokens, d]`.
     pub fn embed_images(&self, images: &Tensor) -> Result<Tensor> {
-        let x = self.vision_tower(images)?;
+        self.embed_images_on(images, &mut LayerGraph::Kept)
+    }
+
+    fn embed_images_on(&self, images: &Tensor, graph: &mut LayerGraph) -> Result<Tensor> {
+        let x = self.vision_tower_on(images, graph)?;
         self.lin(
             &x,
             "paligemma_with_expert.paligemma.model.multi_modal_projector.linear",
@@ -331,6 +409,10 @@ impl QuoVla {
     /// `post_layernorm`, `[N, tokens, vision width]`, before the projector (what Hugging
     /// Face's `SiglipVisionModel` returns as `last_hidden_state`).
     pub fn vision_tower(&self, images: &Tensor) -> Result<Tensor> {
+        self.vision_tower_on(images, &mut LayerGraph::Kept)
+    }
+
+    fn vision_tower_on(&self, images: &Tensor, graph: &mut LayerGraph) -> Result<Tensor> {
         let v = &self.config.vision;
         let (n, c, h, w) = images.dims4()?;
         if c != 3 || h != v.image_size || w != v.image_size {
@@ -355,46 +437,57 @@ impl QuoVla {
             Some(self.p(&format!("{VT}.embeddings.patch_embedding.bias"))?),
         )?;
         x = x.broadcast_add(self.p(&format!("{VT}.embeddings.position_embedding.weight"))?)?;
-        let eps = self.config.ln_eps;
         for i in 0..v.layers {
-            let l = format!("{VT}.encoder.layers.{i}");
-            let ln = |x: &Tensor, name: &str| -> Result<Tensor> {
-                Ok(ops::layer_norm(
-                    x,
-                    self.p(&format!("{l}.{name}.weight"))?,
-                    self.p(&format!("{l}.{name}.bias"))?,
-                    eps,
-                )?)
-            };
-            let h = ln(&x, "layer_norm1")?;
-            let q = ops::split_heads(
-                &self.lin(&h, &format!("{l}.self_attn.q_proj"), true)?,
-                v.heads,
-            )?;
-            let k = ops::split_heads(
-                &self.lin(&h, &format!("{l}.self_attn.k_proj"), true)?,
-                v.heads,
-            )?;
-            let vv = ops::split_heads(
-                &self.lin(&h, &format!("{l}.self_attn.v_proj"), true)?,
-                v.heads,
-            )?;
-            let a = ops::attention(&q, &k, &vv, None)?;
-            x = (x + self.lin(&a, &format!("{l}.self_attn.out_proj"), true)?)?;
-            let h = ln(&x, "layer_norm2")?;
-            let m = self.lin(
-                &ops::gelu_tanh(&self.lin(&h, &format!("{l}.mlp.fc1"), true)?)?,
-                &format!("{l}.mlp.fc2"),
-                true,
-            )?;
-            x = (x + m)?;
+            x = graph
+                .run(Layer::Vision(i), &[x], |layer, inputs| {
+                    self.run_layer(layer, inputs)
+                })?
+                .remove(0);
         }
+        let eps = self.config.ln_eps;
         Ok(ops::layer_norm(
             &x,
             self.p(&format!("{VT}.post_layernorm.weight"))?,
             self.p(&format!("{VT}.post_layernorm.bias"))?,
             eps,
         )?)
+    }
+
+    /// SigLIP encoder layer `i` over `x [N, tokens, width]`.
+    fn vision_layer(&self, x: &Tensor, i: usize) -> Result<Tensor> {
+        let v = &self.config.vision;
+        let eps = self.config.ln_eps;
+        let l = format!("{VT}.encoder.layers.{i}");
+        let ln = |x: &Tensor, name: &str| -> Result<Tensor> {
+            Ok(ops::layer_norm(
+                x,
+                self.p(&format!("{l}.{name}.weight"))?,
+                self.p(&format!("{l}.{name}.bias"))?,
+                eps,
+            )?)
+        };
+        let h = ln(&x, "layer_norm1")?;
+        let q = ops::split_heads(
+            &self.lin(&h, &format!("{l}.self_attn.q_proj"), true)?,
+            v.heads,
+        )?;
+        let k = ops::split_heads(
+            &self.lin(&h, &format!("{l}.self_attn.k_proj"), true)?,
+            v.heads,
+        )?;
+        let vv = ops::split_heads(
+            &self.lin(&h, &format!("{l}.self_attn.v_proj"), true)?,
+            v.heads,
+        )?;
+        let a = ops::attention(&q, &k, &vv, None)?;
+        let x = (x + self.lin(&a, &format!("{l}.self_attn.out_proj"), true)?)?;
+        let h = ln(&x, "layer_norm2")?;
+        let m = self.lin(
+            &ops::gelu_tanh(&self.lin(&h, &format!("{l}.mlp.fc1"), true)?)?,
+            &format!("{l}.mlp.fc2"),
+            true,
+        )?;
+        Ok((x + m)?)
     }
 
     /// Token embeddings × √d, `[B, L, d]`.
@@ -418,6 +511,11 @@ impl QuoVla {
 
     /// The VLM over `[images ; prompt]`, bidirectional over real tokens: `H`.
     pub fn prefix(&self, input: &PrefixInput) -> Result<Prefix> {
+        self.prefix_on(input, &mut LayerGraph::Kept)
+    }
+
+    /// [`QuoVla::prefix`] with the vision tower's and the VLM's layers run as `graph` says.
+    fn prefix_on(&self, input: &PrefixInput, graph: &mut LayerGraph) -> Result<Prefix> {
         let b = input.tokens.len();
         if input.images.len() != input.image_masks.len() {
             return Err(ModelError::Input("one image mask per camera".into()));
@@ -426,7 +524,7 @@ impl QuoVla {
         let mut valid = vec![Vec::new(); b];
         if !input.images.is_empty() {
             let all = Tensor::cat(&input.images, 0)?;
-            let emb = self.embed_images(&all)?;
+            let emb = self.embed_images_on(&all, graph)?;
             let n = self.config.vision.tokens();
             for (c, mask) in input.image_masks.iter().enumerate() {
                 if mask.len() != b {
@@ -489,7 +587,7 @@ impl QuoVla {
             vlm_frozen: false,
         };
         let mask = prefix.key_mask(0, &self.device)?;
-        let out = self.vlm_decoder_layers(&x, &prefix.positions, &mask)?;
+        let out = self.vlm_decoder_on(&x, &prefix.positions, &mask, graph)?;
         Ok(Prefix {
             hidden: out.hidden,
             layer_inputs: out.layer_inputs,
@@ -515,15 +613,35 @@ impl QuoVla {
         positions: &[Vec<i64>],
         mask: &Tensor,
     ) -> Result<DecoderOutput> {
+        self.vlm_decoder_on(x, positions, mask, &mut LayerGraph::Kept)
+    }
+
+    fn vlm_decoder_on(
+        &self,
+        x: &Tensor,
+        positions: &[Vec<i64>],
+        mask: &Tensor,
+        graph: &mut LayerGraph,
+    ) -> Result<DecoderOutput> {
         let g = &self.config.vlm;
         let (cos, sin) =
             ops::rope_tables(positions, g.head_dim, self.config.rope_theta, &self.device)?;
         let mut x = x.clone();
         let mut layer_inputs = Vec::with_capacity(g.layers);
         let mut kv = Vec::with_capacity(g.layers);
-        for i in 0..g.layers {
-            let (next, k, v) =
-                self.vlm_layer(&x, &format!("{LM}.layers.{i}"), g, &cos, &sin, mask)?;
+        for index in 0..g.layers {
+            let layer = Layer::Vlm {
+                index,
+                cos: cos.clone(),
+                sin: sin.clone(),
+                mask: mask.clone(),
+            };
+            let out = graph.run(layer, std::slice::from_ref(&x), |layer, inputs| {
+                self.run_layer(layer, inputs)
+            })?;
+            let [next, k, v]: [Tensor; 3] = out.try_into().map_err(|_| {
+                ModelError::Input("a VLM layer gives its output, keys and values".into())
+            })?;
             layer_inputs.push(x);
             kv.push((k, v));
             x = next;
@@ -871,6 +989,7 @@ impl QuoVla {
                 gate: self.gate_value()?,
                 quant_error: br.quotient.relative_error,
             },
+            tape: br.tape,
         })
     }
 
@@ -894,11 +1013,15 @@ impl QuoVla {
         raw_route: RawRoute,
     ) -> Result<Branches> {
         let (x_t, u) = flow.interpolate(&input.actions)?;
-        let prefix = self.prefix(&input.prefix)?;
+        let mut tape = Tape::default();
         let prefix = if input.vlm_frozen {
-            prefix.vlm_detached()
+            // No gradient enters the VLM: each layer's activations go as it returns.
+            self.prefix_on(&input.prefix, &mut LayerGraph::Dropped)?
+                .vlm_detached()
+        } else if self.execution.recompute_layers {
+            self.prefix_on(&input.prefix, &mut LayerGraph::Recomputed(&mut tape))?
         } else {
-            prefix
+            self.prefix(&input.prefix)?
         };
         let (ctx_q, quotient) = self.quantized_context(&prefix)?;
         let v_q = self.velocity(&ctx_q, &x_t, &flow.tau)?;
@@ -928,6 +1051,7 @@ impl QuoVla {
             v_r_trained,
             u,
             quotient,
+            tape,
         })
     }
 
@@ -942,7 +1066,7 @@ impl QuoVla {
     ) -> Result<Tensor> {
         // The prefix's graph (every VLM activation) is dropped before the Euler steps.
         let ctx = {
-            let prefix = self.prefix(input)?;
+            let prefix = self.prefix_on(input, &mut LayerGraph::Dropped)?;
             self.quantized_context(&prefix)?.0.detached()
         };
         let b = noise.dim(0)?;

@@ -29,7 +29,7 @@ use quovla_model::{
     TrainInput,
 };
 
-use crate::common::perturbed;
+use crate::common::{batch, perturbed, rel_diff};
 
 /// Each op `quovla_model::fused` exports, and the functions allowed to call it: dispatchers
 /// that take it only when `fused::applies` holds and otherwise compute the same value from
@@ -288,60 +288,6 @@ fn calls(body: &str, name: &str) -> bool {
             .next_back()
             .is_none_or(|c| !(c.is_alphanumeric() || c == '_'))
     })
-}
-
-/// A batch of two samples for `model` (two cameras, byte prompts, state).
-fn batch(model: &QuoVla, seed: u64) -> (TrainInput, FlowNoise) {
-    let c = model.config();
-    let (d, b, s) = (Device::Cpu, 2, c.vision.image_size);
-    let mut rng = Rng::new(seed);
-    let mut img = || {
-        Tensor::from_vec(rng.normal_vec(b * 3 * s * s, 0.5), (b, 3, s, s), &d)
-            .unwrap()
-            .clamp(-1.0, 1.0)
-            .unwrap()
-    };
-    let images = vec![img(), img()];
-    let tokens = (0..b)
-        .map(|i| {
-            let mut t = Tokenizer::Bytes
-                .encode(&format!("stack block {i}"), None, PromptFormat::Plain, 16)
-                .unwrap();
-            for id in &mut t.ids {
-                *id %= c.vocab as u32;
-            }
-            t
-        })
-        .collect();
-    let mut rng = Rng::new(seed + 1);
-    let actions = Tensor::from_vec(
-        rng.normal_vec(b * c.horizon * c.action_dim, 0.5),
-        (b, c.horizon, c.action_dim),
-        &d,
-    )
-    .unwrap();
-    let state =
-        Tensor::from_vec(rng.normal_vec(b * c.action_dim, 0.5), (b, c.action_dim), &d).unwrap();
-    let flow = FlowNoise::draw(&mut rng, b, c.horizon, c.action_dim, &d).unwrap();
-    let input = TrainInput {
-        prefix: PrefixInput {
-            images,
-            image_masks: vec![vec![true; b], vec![true, false]],
-            tokens,
-            state: Some(state),
-        },
-        actions,
-        real_action_dims: c.action_dim - 1,
-        vlm_frozen: false,
-    };
-    (input, flow)
-}
-
-/// `max |a − b| / max(max |b|, floor)`.
-fn rel_diff(a: &Tensor, b: &Tensor, floor: f32) -> f32 {
-    let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();
-    let scale = b.abs().unwrap().max_all().unwrap();
-    diff.to_scalar::<f32>().unwrap() / scale.to_scalar::<f32>().unwrap().max(floor)
 }
 
 #[test]

@@ -1,0 +1,107 @@
+//! Activation checkpointing (`Execution::recompute_layers`): a step whose vision and VLM
+//! layers are run again in the backward pass has the loss and the gradients of the step that
+//! keeps every activation.
+#![allow(clippy::unwrap_used)]
+
+use candle_core::Tensor;
+use quovla_model::config::{LoraConfig, ModelConfig};
+use quovla_model::{Execution, ObjectiveConfig, QuoVla, QuotientRoute, RawRoute};
+
+use crate::common::{batch, perturbed, rel_diff};
+
+/// Loss and every parameter's gradient of one step, by name.
+fn step(
+    model: &QuoVla,
+    objective: &ObjectiveConfig,
+    frozen: bool,
+) -> (f32, Vec<(String, Option<Tensor>)>) {
+    let (mut input, flow) = batch(model, 7);
+    input.vlm_frozen = frozen;
+    let out = model.loss(&input, &flow, objective).unwrap();
+    let loss = out.metrics.objective.loss;
+    assert_eq!(
+        out.tape.is_empty(),
+        !model.execution().recompute_layers || frozen,
+        "a tape exactly when layers are checkpointed"
+    );
+    let grads = model.gradients(out.loss, out.tape).unwrap();
+    let by_name = model
+        .params()
+        .vars()
+        .into_iter()
+        .map(|(name, var)| (name, grads.get(var.as_tensor()).cloned()))
+        .collect();
+    (loss, by_name)
+}
+
+/// The worst relative gradient difference between a checkpointed step and a plain one, and
+/// how many gradients were compared; panics when their losses or gradient sets differ.
+fn compare(config: ModelConfig, objective: &ObjectiveConfig, frozen: bool) -> (f32, usize) {
+    let plain = perturbed(config);
+    let checkpointed = plain.clone().with_execution(Execution {
+        recompute_layers: true,
+    });
+    let (loss_p, grads_p) = step(&plain, objective, frozen);
+    let (loss_c, grads_c) = step(&checkpointed, objective, frozen);
+    assert_eq!(
+        loss_p.to_bits(),
+        loss_c.to_bits(),
+        "loss {loss_p} vs {loss_c}"
+    );
+    let mut worst = 0f32;
+    let mut compared = 0;
+    for ((name, gp), (_, gc)) in grads_p.iter().zip(&grads_c) {
+        match (gp, gc) {
+            (Some(gp), Some(gc)) => {
+                // The floor: the attention key biases' gradients are zero but for rounding
+                // (softmax ignores a constant per row), 1e-10 either way.
+                worst = worst.max(rel_diff(gc, gp, 1e-4));
+                compared += 1;
+            }
+            (None, None) => {}
+            _ => panic!("{name}: a gradient with checkpointing or without it only"),
+        }
+    }
+    (worst, compared)
+}
+
+#[test]
+fn checkpointed_layers_give_the_same_loss_and_gradients() {
+    let base = ModelConfig::tiny();
+    let mut final_route = base.clone();
+    final_route.quotient.route = QuotientRoute::Final;
+    let mut lora = base.clone();
+    lora.lora = Some(LoraConfig {
+        rank: 4,
+        alpha: 8.0,
+    });
+    let trained_raw = ObjectiveConfig {
+        raw_route: RawRoute::Trained,
+        ..ObjectiveConfig::default()
+    };
+    let cases = [
+        (
+            "per-layer route",
+            base.clone(),
+            ObjectiveConfig::default(),
+            100,
+        ),
+        ("final route", final_route, ObjectiveConfig::default(), 110),
+        ("raw route trained", base.clone(), trained_raw, 100),
+        ("LoRA", lora, ObjectiveConfig::default(), 110),
+    ];
+    for (what, config, objective, at_least) in cases {
+        let (worst, compared) = compare(config, &objective, false);
+        // Observed: the final route bit for bit; the others ≤ 2.6e-6 of the largest (sums
+        // over several backward passes added in another order).
+        assert!(
+            worst <= 1e-5,
+            "{what}: gradients differ by {worst} of their largest"
+        );
+        assert!(compared >= at_least, "{what}: only {compared} gradients");
+        eprintln!("{what}: {compared} gradients, worst relative difference {worst:e}");
+    }
+    // A frozen VLM records nothing (its layers are dropped as they go): the same step.
+    let (worst, _) = compare(base, &ObjectiveConfig::default(), true);
+    assert_eq!(worst, 0.0);
+}
