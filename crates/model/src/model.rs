@@ -245,6 +245,10 @@ pub struct Execution {
     /// a training step keeps each layer's inputs and outputs only and runs the layer again
     /// in the backward pass.
     pub recompute_layers: bool,
+    /// The linear layers' matrix products (the vision tower's, both Gemmas', the projector
+    /// and the action heads) in bf16 with f32 accumulation ([`ops::linear_bf16`]); the
+    /// attention products, the quotient block and LoRA's `B·A` stay f32.
+    pub bf16_matmuls: bool,
 }
 
 /// The model: config and parameters.
@@ -350,7 +354,16 @@ impl QuoVla {
         } else {
             None
         };
-        Ok(ops::linear(x, &w, b)?)
+        self.linear(x, &w, b)
+    }
+
+    /// `x · Wᵀ + b` in the precision of [`Execution::bf16_matmuls`].
+    fn linear(&self, x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+        Ok(if self.execution.bf16_matmuls {
+            ops::linear_bf16(x, w, b)?
+        } else {
+            ops::linear(x, w, b)?
+        })
     }
 
     /// `{prefix}.weight`, with its LoRA update `(alpha / r) · B·A` added when it has adapters.
@@ -431,7 +444,7 @@ impl QuoVla {
         let kernel = self
             .p(&format!("{VT}.embeddings.patch_embedding.weight"))?
             .reshape((v.width, 3 * p * p))?;
-        let mut x = ops::linear(
+        let mut x = self.linear(
             &patches,
             &kernel,
             Some(self.p(&format!("{VT}.embeddings.patch_embedding.bias"))?),
@@ -697,7 +710,7 @@ impl QuoVla {
         let project = |name: &str| -> Result<Tensor> {
             let w = self.weight(&format!("{p}.{name}"))?;
             let w = if frozen { w.detach() } else { w };
-            Ok(ops::split_heads(&ops::linear(h, &w, None)?, kv_heads)?)
+            Ok(ops::split_heads(&self.linear(h, &w, None)?, kv_heads)?)
         };
         let k = ops::apply_rope(&project("k_proj")?, cos, sin)?;
         let v = project("v_proj")?;
@@ -735,11 +748,13 @@ impl QuoVla {
     }
 
     fn geglu(&self, h: &Tensor, l: &str) -> Result<Tensor> {
-        let hidden = ops::gated_gelu(
-            h,
-            &self.weight(&format!("{l}.mlp.gate_proj"))?,
-            &self.weight(&format!("{l}.mlp.up_proj"))?,
-        )?;
+        let gate = self.weight(&format!("{l}.mlp.gate_proj"))?;
+        let up = self.weight(&format!("{l}.mlp.up_proj"))?;
+        let hidden = if self.execution.bf16_matmuls {
+            ops::gated_gelu_bf16(h, &gate, &up)?
+        } else {
+            ops::gated_gelu(h, &gate, &up)?
+        };
         self.lin(&hidden, &format!("{l}.mlp.down_proj"), false)
     }
 

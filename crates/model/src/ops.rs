@@ -49,6 +49,26 @@ pub fn linear_composed(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Ten
     }
 }
 
+/// [`linear`] with bf16 operands and a bf16 product, accumulated in f32 (a GPU's tensor
+/// cores; candle's CPU matmul widens bf16 to f32, multiplies and narrows back, the same
+/// numbers), widened to f32 before the bias. The backward pass's two products are bf16
+/// too; the gradients reaching `x`, `w` and `b` are f32, so `w` stays an f32 master
+/// weight.
+pub fn linear_bf16(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let y = linear_composed(&x.to_dtype(DType::BF16)?, &w.to_dtype(DType::BF16)?, None)?
+        .to_dtype(x.dtype())?;
+    match b {
+        Some(b) => add_bias(&y, b),
+        None => Ok(y),
+    }
+}
+
+/// [`gated_gelu`] with its two products by [`linear_bf16`] (the GELU and the product in
+/// f32).
+pub fn gated_gelu_bf16(x: &Tensor, w_gate: &Tensor, w_up: &Tensor) -> Result<Tensor> {
+    gelu_tanh(&linear_bf16(x, w_gate, None)?)? * linear_bf16(x, w_up, None)?
+}
+
 /// Gemma's gated MLP before the down projection: `gelu_tanh(x·W_gateᵀ) ⊙ (x·W_upᵀ)`.
 pub fn gated_gelu(x: &Tensor, w_gate: &Tensor, w_up: &Tensor) -> Result<Tensor> {
     if [x, w_gate, w_up].iter().all(|t| fused::applies(t))

@@ -55,6 +55,18 @@ pub enum PromptFormat {
     Plain,
 }
 
+/// The number format of the linear layers' matrix products (DESIGN §21 "bf16").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// Everything in f32.
+    #[default]
+    F32,
+    /// bf16 operands and results, f32 accumulation (a GPU's tensor cores; the CPU computes
+    /// the same numbers); weights, gradients and AdamW stay f32.
+    Bf16,
+}
+
 /// The straight-through estimator of the quantizer (DESIGN §6).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -138,6 +150,15 @@ pub struct TrainConfig {
     /// and serving merge the adapters into the weights.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lora: Option<LoraSettings>,
+    /// Activation checkpointing: the vision tower's and the VLM's layers keep only their
+    /// inputs and outputs, and run again in the backward pass (less memory for about one
+    /// more forward pass of them per step); default false.
+    #[serde(default)]
+    pub activation_checkpointing: bool,
+    /// `f32` (default) or `bf16`: the linear layers' matrix products in bf16 with f32
+    /// accumulation; weights, gradients and optimizer state stay f32.
+    #[serde(default)]
+    pub precision: Precision,
     /// The quotient block.
     #[serde(default)]
     pub quotient: QuotientConfig,

@@ -15,7 +15,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use candle_core::{Device, Tensor};
 use quovla_model::config::{ModelConfig, ParamPart};
-use quovla_model::{FlowNoise, ObjectiveConfig, PrefixInput, QuoVla, Rng, Tokens, TrainInput};
+use quovla_model::{
+    Execution, FlowNoise, ObjectiveConfig, PrefixInput, QuoVla, Rng, Tokens, TrainInput,
+};
 use serde::Serialize;
 
 use crate::config::{freeze_alias, TrainConfig, VISION_PREFIX, VLM_PREFIX};
@@ -215,6 +217,8 @@ pub struct MemoryPlan {
     pub batch_size: usize,
     /// Weights, gradients and optimizer state are f32.
     pub dtype: &'static str,
+    /// Activation checkpointing and the matrix products' precision (the probes ran so).
+    pub execution: Execution,
     /// Per part of the model.
     pub parts: Vec<PartPlan>,
     /// The step's activations (None: the counting allocator is not installed).
@@ -322,6 +326,7 @@ pub fn probe_activations(
     shape: ProbeShape,
     objective: &ObjectiveConfig,
     vlm_frozen: bool,
+    execution: Execution,
 ) -> Result<Option<Activations>> {
     if !CountingAlloc::installed() {
         return Ok(None);
@@ -338,19 +343,21 @@ pub fn probe_activations(
     };
     // A first pass at the largest probe's size grows the matrix products' per-thread scratch
     // buffers, which then stay: measured inside a probe they would count as activations.
-    probe_step(&cut(2, 2), shape, objective, vlm_frozen, 2)?;
-    let base_1 = probe_step(&cut(1, 1), shape, objective, vlm_frozen, 1)?;
-    let base_2 = probe_step(&cut(1, 1), shape, objective, vlm_frozen, 2)?;
+    probe_step(&cut(2, 2), shape, objective, (vlm_frozen, execution), 2)?;
+    let base_1 = probe_step(&cut(1, 1), shape, objective, (vlm_frozen, execution), 1)?;
+    let base_2 = probe_step(&cut(1, 1), shape, objective, (vlm_frozen, execution), 2)?;
     let per_sample = base_2.saturating_sub(base_1);
     let fixed = base_1.saturating_sub(per_sample);
     // Per extra layer, per sample (measured at batch 2).
     let vision_layer = if model.vision.layers > 1 && shape.cameras > 0 {
-        probe_step(&cut(2, 1), shape, objective, vlm_frozen, 2)?.saturating_sub(base_2) / 2
+        probe_step(&cut(2, 1), shape, objective, (vlm_frozen, execution), 2)?.saturating_sub(base_2)
+            / 2
     } else {
         0
     };
     let layer = if model.vlm.layers > 1 {
-        probe_step(&cut(1, 2), shape, objective, vlm_frozen, 2)?.saturating_sub(base_2) / 2
+        probe_step(&cut(1, 2), shape, objective, (vlm_frozen, execution), 2)?.saturating_sub(base_2)
+            / 2
     } else {
         0
     };
@@ -368,11 +375,11 @@ fn probe_step(
     model: &ModelConfig,
     shape: ProbeShape,
     objective: &ObjectiveConfig,
-    vlm_frozen: bool,
+    (vlm_frozen, execution): (bool, Execution),
     b: usize,
 ) -> Result<u64> {
     let device = Device::Cpu;
-    let net = QuoVla::new(model.clone(), 0, &device)?;
+    let net = QuoVla::new(model.clone(), 0, &device)?.with_execution(execution);
     let mut rng = Rng::derive(0, "memory plan");
     let s = model.vision.image_size;
     let images = (0..shape.cameras)
@@ -411,10 +418,7 @@ fn probe_step(
     let before = CountingAlloc::live();
     CountingAlloc::reset_peak();
     let out = net.loss(&input, &flow, objective)?;
-    let grads = out
-        .loss
-        .backward()
-        .map_err(|e| Error::Options(format!("memory plan probe: {e}")))?;
+    let grads = net.gradients(out.loss, out.tape)?;
     let peak = CountingAlloc::peak();
     let grad_bytes: u64 = net
         .params()
@@ -492,8 +496,20 @@ pub fn parse_bytes(text: &str) -> Option<u64> {
 /// The plan as lines of text (the CLI prints them).
 pub fn render(plan: &MemoryPlan, gpu_memory: Option<u64>) -> Vec<String> {
     let mut lines = vec![format!(
-        "memory plan: preset {}, batch {}, {} weights, gradients and AdamW moments",
-        plan.preset, plan.batch_size, plan.dtype
+        "memory plan: preset {}, batch {}, {} weights, gradients and AdamW moments{}{}",
+        plan.preset,
+        plan.batch_size,
+        plan.dtype,
+        if plan.execution.bf16_matmuls {
+            ", bf16 matrix products"
+        } else {
+            ""
+        },
+        if plan.execution.recompute_layers {
+            ", activation checkpointing"
+        } else {
+            ""
+        }
     )];
     lines.push(format!(
         "  {:<20} {:>13} {:>13} {:>10} {:>10} {:>10}",
@@ -571,6 +587,7 @@ mod tests {
             preset: "t".into(),
             batch_size: 4,
             dtype: "f32",
+            execution: Execution::default(),
             parts: vec![PartPlan {
                 part: ParamPart::Gemma,
                 label: "g",

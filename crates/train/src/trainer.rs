@@ -10,12 +10,14 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use quovla_dataset::{ChunkDataset, Split};
 use quovla_model::weights::load_pretrained;
-use quovla_model::{FlowNoise, ModelConfig, PrefixInput, QuoVla, Rng, Tokenizer, TrainInput};
+use quovla_model::{
+    Execution, FlowNoise, ModelConfig, PrefixInput, QuoVla, Rng, Tokenizer, TrainInput,
+};
 use quovla_stats::Normalizer;
 use serde::Serialize;
 
 use crate::checkpoint::{self, Checkpoint, CheckpointState};
-use crate::config::{Preset, PromptFormat, Ste, TrainConfig};
+use crate::config::{Precision, Preset, PromptFormat, Ste, TrainConfig};
 use crate::error::{CandleExt, Error, Result};
 use crate::loader::{Batch, DataShape, LoaderOptions, LoaderState, TrainLoader, ValidationLoader};
 use crate::plan::{self, CountingAlloc, MemoryPlan, ProbeShape, Trained};
@@ -261,16 +263,26 @@ pub fn memory_plan(
         },
         &config.objective,
         trained.vlm_frozen,
+        execution(config),
     )?;
     Ok(MemoryPlan {
         preset: model_cfg.preset.clone(),
         batch_size: config.batch_size,
         dtype: "f32",
+        execution: execution(config),
         parts: plan::parts(model_cfg, trained),
         activations,
         loader_bytes: Some(plan::loader_bytes(dataset, loader_options, shape)),
         baseline_bytes: baseline,
     })
+}
+
+/// How the config's steps run: activation checkpointing and the matrix products' precision.
+pub fn execution(config: &TrainConfig) -> Execution {
+    Execution {
+        recompute_layers: config.activation_checkpointing,
+        bf16_matmuls: config.precision == Precision::Bf16,
+    }
 }
 
 /// The memory plan of a config, without training (`quovla train --plan`).
@@ -346,7 +358,7 @@ pub fn train(
     on_event(Event::Plan(&memory));
     // The run's peak from here (the probes had their own).
     CountingAlloc::reset_peak();
-    let model = QuoVla::new(model_cfg, config.seed, device)?;
+    let model = QuoVla::new(model_cfg, config.seed, device)?.with_execution(execution(config));
     let tokenizer = tokenizer(config)?;
     let format = prompt_format(config);
     let objective = config.objective.clone();
@@ -426,13 +438,9 @@ pub fn train(
         let t1 = Instant::now();
         let out = model.loss(&input, &flow, &objective)?;
         let t2 = Instant::now();
-        let grads = out
-            .loss
-            .backward()
-            .ctx(|| format!("backward at step {}", step + 1))?;
         // The graph (every activation) goes before the optimizer step, not after it.
         let metrics = out.metrics;
-        drop(out);
+        let grads = model.gradients(out.loss, out.tape)?;
         let t3 = Instant::now();
         let lr = schedule.lr(step);
         let stats = optimizer.step(&params, &grads, lr)?;

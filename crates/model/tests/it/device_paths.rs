@@ -24,10 +24,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use quovla_model::config::ModelConfig;
-use quovla_model::{
-    fused, FlowNoise, ObjectiveConfig, PrefixInput, PromptFormat, QuoVla, Rng, Tokenizer,
-    TrainInput,
-};
+use quovla_model::{fused, ObjectiveConfig, Rng};
 
 use crate::common::{batch, perturbed, rel_diff};
 

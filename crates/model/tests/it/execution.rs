@@ -1,9 +1,10 @@
-//! Activation checkpointing (`Execution::recompute_layers`): a step whose vision and VLM
-//! layers are run again in the backward pass has the loss and the gradients of the step that
-//! keeps every activation.
+//! How a step runs ([`Execution`]): with activation checkpointing, a step whose vision and
+//! VLM layers are run again in the backward pass has the loss and the gradients of the step
+//! that keeps every activation; with bf16 matrix products, the step's numbers are rounded
+//! but close to f32's, and every gradient is still there, in f32.
 #![allow(clippy::unwrap_used)]
 
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
 use quovla_model::config::{LoraConfig, ModelConfig};
 use quovla_model::{Execution, ObjectiveConfig, QuoVla, QuotientRoute, RawRoute};
 
@@ -40,6 +41,7 @@ fn compare(config: ModelConfig, objective: &ObjectiveConfig, frozen: bool) -> (f
     let plain = perturbed(config);
     let checkpointed = plain.clone().with_execution(Execution {
         recompute_layers: true,
+        ..Execution::default()
     });
     let (loss_p, grads_p) = step(&plain, objective, frozen);
     let (loss_c, grads_c) = step(&checkpointed, objective, frozen);
@@ -104,4 +106,57 @@ fn checkpointed_layers_give_the_same_loss_and_gradients() {
     // A frozen VLM records nothing (its layers are dropped as they go): the same step.
     let (worst, _) = compare(base, &ObjectiveConfig::default(), true);
     assert_eq!(worst, 0.0);
+}
+
+#[test]
+fn bf16_matrix_products_round_and_stay_close_to_f32() {
+    let f32_model = perturbed(ModelConfig::tiny());
+    let bf16 = Execution {
+        bf16_matmuls: true,
+        ..Execution::default()
+    };
+    let bf16_model = f32_model.clone().with_execution(bf16);
+    let objective = ObjectiveConfig::default();
+    let (loss_f, grads_f) = step(&f32_model, &objective, false);
+    let (loss_b, grads_b) = step(&bf16_model, &objective, false);
+    // Rounded (bf16 keeps 8 significant bits), but close.
+    assert_ne!(loss_f.to_bits(), loss_b.to_bits(), "bf16 changed nothing");
+    let off = (loss_f - loss_b).abs() / loss_f.abs();
+    assert!(off <= 1e-2, "loss {loss_b} in bf16 vs {loss_f}: {off}");
+    let mut worst = (0f32, String::new());
+    for ((name, gf), (_, gb)) in grads_f.iter().zip(&grads_b) {
+        match (gf, gb) {
+            (Some(gf), Some(gb)) => {
+                assert_eq!(
+                    gb.dtype(),
+                    DType::F32,
+                    "{name}: the master weight's gradient"
+                );
+                let r = rel_diff(gb, gf, 1e-4);
+                if r > worst.0 {
+                    worst = (r, name.clone());
+                }
+            }
+            (None, None) => {}
+            _ => panic!("{name}: a gradient in one precision only"),
+        }
+    }
+    // Observed: ≤ 3 % of a gradient's largest entry.
+    assert!(
+        worst.0 <= 0.1,
+        "{}: gradients differ by {}",
+        worst.1,
+        worst.0
+    );
+    eprintln!(
+        "bf16: loss {loss_b} vs {loss_f}; worst gradient {} ({})",
+        worst.0, worst.1
+    );
+    // Checkpointing recomputes the same rounded numbers.
+    let both = f32_model.with_execution(Execution {
+        recompute_layers: true,
+        ..bf16
+    });
+    let (loss_both, _) = step(&both, &objective, false);
+    assert_eq!(loss_both.to_bits(), loss_b.to_bits());
 }
