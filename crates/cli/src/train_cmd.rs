@@ -23,6 +23,9 @@ pub struct TrainArgs {
     /// Stop after this many steps in total (a checkpoint is written there).
     #[arg(long)]
     pub stop_at: Option<u64>,
+    /// Write no checkpoint, not even at the end (benchmarks, dry runs).
+    #[arg(long)]
+    pub no_checkpoints: bool,
     /// `cpu`, or `cuda:N` when built with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -133,6 +136,7 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<ExitCode> {
     let options = TrainOptions {
         resume: args.resume,
         stop_at: args.stop_at,
+        no_checkpoints: args.no_checkpoints,
         device: device(&args.device)?,
     };
     let show = !args.quiet && std::io::stderr().is_terminal();

@@ -13,7 +13,7 @@ use crate::objective::{self, ObjectiveMetrics};
 use crate::ops;
 use crate::params::Params;
 use crate::quotient::{self, QuotientStats};
-use crate::recompute::{Layer, LayerGraph, Tape};
+use crate::recompute::{Layer, LayerGraph, QuotientLayer, Tape};
 use crate::tokenizer::Tokens;
 use crate::Rng;
 
@@ -241,7 +241,8 @@ impl FlowNoise {
 /// its checkpoint.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct Execution {
-    /// Activation checkpointing per vision-tower and VLM layer (see [`crate::recompute`]):
+    /// Activation checkpointing per vision-tower layer, VLM layer and `per_layer` quotient
+    /// block (see [`crate::recompute`]):
     /// a training step keeps each layer's inputs and outputs only and runs the layer again
     /// in the backward pass.
     pub recompute_layers: bool,
@@ -309,6 +310,7 @@ impl QuoVla {
         };
         match layer {
             Layer::Vision(i) => Ok(vec![self.vision_layer(x, *i)?]),
+            Layer::Quotient { index, under } => self.quotient_layer(x, *index, under),
             Layer::Vlm {
                 index,
                 cos,
@@ -762,14 +764,45 @@ impl QuoVla {
     fn quotient_block(&self, prefix: &Prefix, hidden: &Tensor) -> Result<(Tensor, QuotientStats)> {
         let mask = prefix.key_mask(0, &self.device)?;
         let valid = prefix.valid_column(&self.device)?;
+        self.quotient_block_under(hidden, &mask, &valid)
+    }
+
+    /// [`QuoVla::quotient_block`] under the prefix's key mask and valid-token column.
+    fn quotient_block_under(
+        &self,
+        hidden: &Tensor,
+        mask: &Tensor,
+        valid: &Tensor,
+    ) -> Result<(Tensor, QuotientStats)> {
         quotient::quotient_block(
             &self.params,
             &self.config.quotient,
             hidden,
-            &mask,
-            &valid,
+            mask,
+            valid,
             self.config.ln_eps,
         )
+    }
+
+    /// The `per_layer` quotient route at VLM layer `index`: the block over the layer's input
+    /// `x`, then that layer's input norm and key/value projections (`frozen`: as constants):
+    /// `(keys, values, the block's relative error as a one-element tensor)`.
+    fn quotient_layer(
+        &self,
+        x: &Tensor,
+        index: usize,
+        under: &QuotientLayer,
+    ) -> Result<Vec<Tensor>> {
+        let (x_tilde, stats) = self.quotient_block_under(x, &under.mask, &under.valid)?;
+        let (_, k, v) = self.vlm_layer_kv(
+            &x_tilde,
+            &format!("{LM}.layers.{index}"),
+            &self.config.vlm,
+            (&under.cos, &under.sin),
+            under.frozen,
+        )?;
+        let error = Tensor::new(&[stats.relative_error], &self.device)?;
+        Ok(vec![k, v, error])
     }
 
     /// The gate g's current value (1 without the gated STE or the block).
@@ -801,12 +834,20 @@ impl QuoVla {
     /// `final`, the block over `H` and the expert's own per-layer projections
     /// (`quovla.expert_prefix.*`).
     pub fn quantized_context(&self, prefix: &Prefix) -> Result<(ExpertContext, QuotientStats)> {
+        self.quantized_context_on(prefix, &mut LayerGraph::Kept)
+    }
+
+    /// [`QuoVla::quantized_context`] with the `per_layer` route's layers run as `graph` says.
+    fn quantized_context_on(
+        &self,
+        prefix: &Prefix,
+        graph: &mut LayerGraph,
+    ) -> Result<(ExpertContext, QuotientStats)> {
         let q = &self.config.quotient;
         if !q.enabled {
             return Ok((self.raw_context(prefix)?, QuotientStats::default()));
         }
         let e = &self.config.expert;
-        let g = &self.config.vlm;
         let (cos, sin) = ops::rope_tables(
             &prefix.positions,
             e.head_dim,
@@ -824,16 +865,31 @@ impl QuoVla {
                         e.layers
                     )));
                 }
-                for (i, x) in prefix.layer_inputs.iter().enumerate() {
-                    let (x_tilde, stats) = self.quotient_block(prefix, x)?;
-                    error += stats.relative_error;
-                    let (_, k, v) = self.vlm_layer_kv(
-                        &x_tilde,
-                        &format!("{LM}.layers.{i}"),
-                        g,
-                        (&cos, &sin),
-                        prefix.vlm_frozen,
-                    )?;
+                let under = QuotientLayer {
+                    cos: cos.clone(),
+                    sin: sin.clone(),
+                    mask: prefix.key_mask(0, &self.device)?,
+                    valid: prefix.valid_column(&self.device)?,
+                    frozen: prefix.vlm_frozen,
+                };
+                for (index, x) in prefix.layer_inputs.iter().enumerate() {
+                    let layer = Layer::Quotient {
+                        index,
+                        under: under.clone(),
+                    };
+                    let out = graph.run(layer, std::slice::from_ref(x), |layer, inputs| {
+                        self.run_layer(layer, inputs)
+                    })?;
+                    let [k, v, layer_error]: [Tensor; 3] = out.try_into().map_err(|_| {
+                        ModelError::Input(
+                            "a quotient layer gives keys, values and its error".into(),
+                        )
+                    })?;
+                    error += layer_error
+                        .to_vec1::<f32>()?
+                        .first()
+                        .copied()
+                        .unwrap_or(0.0);
                     kv.push((k, v));
                 }
                 error /= e.layers.max(1) as f32;
@@ -1038,7 +1094,11 @@ impl QuoVla {
         } else {
             self.prefix(&input.prefix)?
         };
-        let (ctx_q, quotient) = self.quantized_context(&prefix)?;
+        let (ctx_q, quotient) = if self.execution.recompute_layers {
+            self.quantized_context_on(&prefix, &mut LayerGraph::Recomputed(&mut tape))?
+        } else {
+            self.quantized_context(&prefix)?
+        };
         let v_q = self.velocity(&ctx_q, &x_t, &flow.tau)?;
         let (v_r, v_r_trained) = if raw_branch {
             let ctx_r = self.raw_context(&prefix)?;

@@ -1,5 +1,6 @@
-//! Activation checkpointing per transformer layer: a layer's forward keeps only its inputs
-//! and outputs, and the backward pass runs the layer again to get its gradients.
+//! Activation checkpointing per transformer layer — the vision tower's, the VLM's, and the
+//! `per_layer` quotient route's block at each VLM layer: a layer's forward keeps only its
+//! inputs and outputs, and the backward pass runs the layer again to get its gradients.
 //!
 //! candle has no recompute hook and every op keeps its inputs alive, so the graph itself
 //! cannot drop a layer's intermediates. Instead each checkpointed layer runs on leaf copies
@@ -38,6 +39,21 @@ pub(crate) enum Layer {
         sin: Tensor,
         mask: Tensor,
     },
+    /// The `per_layer` quotient route at VLM layer `index`: `x → (keys, values, error)`.
+    Quotient { index: usize, under: QuotientLayer },
+}
+
+/// What every layer of the `per_layer` quotient route runs under.
+#[derive(Debug, Clone)]
+pub(crate) struct QuotientLayer {
+    /// The expert's RoPE tables at the prefix's positions.
+    pub cos: Tensor,
+    pub sin: Tensor,
+    /// The prefix's key mask and valid-token column.
+    pub mask: Tensor,
+    pub valid: Tensor,
+    /// The VLM's norms and projections enter as constants.
+    pub frozen: bool,
 }
 
 #[derive(Debug, Clone)]

@@ -113,6 +113,10 @@ pub struct TrainConfig {
     /// initialization.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub weights: Option<PathBuf>,
+    /// The folder holding `tokenizer.json` for `pi05` when it is not `weights` (a `pi05`
+    /// model trained from random weights still tokenizes its prompts).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tokenizer: Option<PathBuf>,
     /// Optimizer steps (default 30000).
     #[serde(default = "default_steps")]
     pub steps: u64,

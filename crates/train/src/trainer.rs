@@ -67,11 +67,16 @@ pub fn tokenizer(config: &TrainConfig) -> Result<Tokenizer> {
     match config.preset {
         Preset::Tiny => Ok(Tokenizer::Bytes),
         Preset::Pi05 => {
-            let folder = config.weights.as_ref().ok_or_else(|| {
-                Error::Options(
-                    "the pi05 preset needs `weights` (a folder with tokenizer.json)".into(),
-                )
-            })?;
+            let folder = config
+                .tokenizer
+                .as_ref()
+                .or(config.weights.as_ref())
+                .ok_or_else(|| {
+                    Error::Options(
+                        "the pi05 preset needs `weights` or `tokenizer` (a folder with tokenizer.json)"
+                            .into(),
+                    )
+                })?;
             Ok(Tokenizer::from_folder(folder)?)
         }
     }
@@ -214,6 +219,9 @@ pub struct TrainOptions {
     /// Stop after this many steps in total even if the config asks for more (a checkpoint is
     /// written there), e.g. to test resuming.
     pub stop_at: Option<u64>,
+    /// Write no checkpoint, not even the last (benchmarks: π0.5's weights and AdamW moments
+    /// are ≈ 37 GB).
+    pub no_checkpoints: bool,
     /// Where the tensors live.
     pub device: Device,
 }
@@ -504,8 +512,9 @@ pub fn train(
             on_event(Event::Validation(&v));
             summary.validation = Some(v);
         }
-        let checkpoint_now =
-            (config.checkpoint.every > 0 && step % config.checkpoint.every == 0) || step == total;
+        let checkpoint_now = !options.no_checkpoints
+            && ((config.checkpoint.every > 0 && step % config.checkpoint.every == 0)
+                || step == total);
         if checkpoint_now {
             metrics_file
                 .flush()

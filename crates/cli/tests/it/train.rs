@@ -601,8 +601,19 @@ fn the_memory_plan_is_within_15_percent_of_the_measured_peak() {
     let root = scratch.path();
     let data = chunks(root);
     // tiny at batch 4, and a mid-size footprint: batch 16 with 4-pixel patches (256 image
-    // tokens per camera instead of 64), about 30× the activations.
-    for (run, extra, batch) in [("tiny", "", 4), ("mid", "patch_size = 4\n", 16)] {
+    // tokens per camera instead of 64), about 30× the activations; that one again with
+    // activation checkpointing and with bf16 matrix products.
+    let mut peaks = std::collections::BTreeMap::new();
+    for (run, extra, batch) in [
+        ("tiny", "", 4),
+        ("mid", "patch_size = 4\n", 16),
+        (
+            "mid-checkpointed",
+            "patch_size = 4\nactivation_checkpointing = true\n",
+            16,
+        ),
+        ("mid-bf16", "patch_size = 4\nprecision = \"bf16\"\n", 16),
+    ] {
         let cfg = config(root, &data, run, extra);
         let text = std::fs::read_to_string(&cfg).unwrap();
         std::fs::write(
@@ -625,6 +636,7 @@ fn the_memory_plan_is_within_15_percent_of_the_measured_peak() {
             off <= 0.15,
             "{run}: planned {planned} vs measured {measured}"
         );
+        peaks.insert(run, measured);
         // `--plan` alone prints the same plan and trains nothing.
         let out = quovla_ok(&[
             "train",
@@ -637,6 +649,26 @@ fn the_memory_plan_is_within_15_percent_of_the_measured_peak() {
         let text = String::from_utf8_lossy(&out.stdout);
         assert!(text.contains("fits 80.0 GiB: batch up to"), "{text}");
     }
+    // Checkpointing: the same steps (losses bit for bit), a lower peak.
+    let losses = |run: &str| std::fs::read_to_string(root.join(run).join("metrics.jsonl")).unwrap();
+    let loss_lines = |run: &str| -> Vec<String> {
+        losses(run)
+            .lines()
+            .filter_map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).ok()?;
+                Some(format!("{} {}", v.get("step")?, v.get("loss")?))
+            })
+            .collect()
+    };
+    assert_eq!(loss_lines("mid"), loss_lines("mid-checkpointed"));
+    assert_eq!(loss_lines("mid").len(), 2);
+    let (plain, checkpointed) = (peaks["mid"], peaks["mid-checkpointed"]);
+    eprintln!(
+        "checkpointing: peak {:.1} → {:.1} MiB",
+        plain / 1048576.0,
+        checkpointed / 1048576.0
+    );
+    assert!(checkpointed < 0.9 * plain, "{checkpointed} vs {plain}");
     let cfg = config(root, &data, "bad", "");
     let out = quovla(&[
         "train",
@@ -712,4 +744,62 @@ fn lora_trains_only_the_adapters_of_the_vlm_resumes_and_samples_merged() {
     ]);
     let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(doc["mse"].as_f64().unwrap().is_finite());
+}
+
+/// bf16 matrix products track the f32 run of the same config (same batches, same noise)
+/// over 200 steps.
+#[test]
+fn a_bf16_run_tracks_the_f32_run_over_200_steps() {
+    let scratch = TempDir::new("train-bf16");
+    let root = scratch.path();
+    let data = chunks(root);
+    let long = |run: &str, extra: &str| {
+        let cfg = config(root, &data, run, extra);
+        let text = std::fs::read_to_string(&cfg).unwrap();
+        let text = text
+            .replace("steps = 4\n", "steps = 200\n")
+            .replace("decay_steps = 4", "decay_steps = 200")
+            .replace("[checkpoint]\nevery = 2", "[checkpoint]\nevery = 200")
+            .replace("[validation]\nevery = 100", "[validation]\nevery = 0");
+        std::fs::write(&cfg, text).unwrap();
+        quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
+        std::fs::read_to_string(root.join(run).join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .filter_map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).ok()?;
+                v.get("loss")?.as_f64()
+            })
+            .collect::<Vec<f64>>()
+    };
+    let f32_losses = long("f32", "");
+    let bf16_losses = long("bf16", "precision = \"bf16\"\n");
+    assert_eq!(f32_losses.len(), 200);
+    assert_eq!(bf16_losses.len(), 200);
+    assert_ne!(f32_losses, bf16_losses, "bf16 changed nothing");
+    // Per step, and over windows of 20 steps (the loss of one batch is noisy).
+    let step_off = f32_losses
+        .iter()
+        .zip(&bf16_losses)
+        .map(|(a, b)| (a - b).abs() / a.abs())
+        .fold(0f64, f64::max);
+    let window_off = f32_losses
+        .chunks(20)
+        .zip(bf16_losses.chunks(20))
+        .map(|(a, b)| {
+            let (a, b): (f64, f64) = (a.iter().sum(), b.iter().sum());
+            (a - b).abs() / a.abs()
+        })
+        .fold(0f64, f64::max);
+    let learned = |l: &[f64]| l[..20].iter().sum::<f64>() / l[180..].iter().sum::<f64>();
+    eprintln!(
+        "bf16 vs f32 over 200 steps: worst step {:.2} %, worst 20-step mean {:.2} %; loss fell {:.2}× (f32) and {:.2}× (bf16)",
+        step_off * 100.0,
+        window_off * 100.0,
+        learned(&f32_losses),
+        learned(&bf16_losses)
+    );
+    assert!(window_off <= 0.03, "20-step means differ by {window_off}");
+    assert!(step_off <= 0.10, "a step's loss differs by {step_off}");
+    assert!(learned(&bf16_losses) > 1.2, "the bf16 run did not learn");
 }

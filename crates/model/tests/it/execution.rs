@@ -20,9 +20,11 @@ fn step(
     input.vlm_frozen = frozen;
     let out = model.loss(&input, &flow, objective).unwrap();
     let loss = out.metrics.objective.loss;
+    // Frozen, the VLM's layers drop their activations as they go; the quotient route's
+    // still train, and are checkpointed.
     assert_eq!(
         out.tape.is_empty(),
-        !model.execution().recompute_layers || frozen,
+        !model.execution().recompute_layers,
         "a tape exactly when layers are checkpointed"
     );
     let grads = model.gradients(out.loss, out.tape).unwrap();
@@ -103,9 +105,10 @@ fn checkpointed_layers_give_the_same_loss_and_gradients() {
         assert!(compared >= at_least, "{what}: only {compared} gradients");
         eprintln!("{what}: {compared} gradients, worst relative difference {worst:e}");
     }
-    // A frozen VLM records nothing (its layers are dropped as they go): the same step.
-    let (worst, _) = compare(base, &ObjectiveConfig::default(), true);
-    assert_eq!(worst, 0.0);
+    // A frozen VLM: only the quotient route is recorded.
+    let (worst, compared) = compare(base, &ObjectiveConfig::default(), true);
+    assert!(worst <= 1e-5, "frozen VLM: gradients differ by {worst}");
+    assert!(compared >= 30, "frozen VLM: only {compared} gradients");
 }
 
 #[test]
