@@ -19,7 +19,8 @@
 # (nvidia-smi, sampled every 100 ms, less what was in use before), and for quovla the memory
 # plan's prediction beside its measured peak. Environment: BATCH (32), STEPS (20 timed),
 # WARMUP (2), DEVICE (cuda:0; `cpu` runs the same flow on the CPU with PRESET=tiny, to check
-# the script), PRESET (pi05), SKIP_LEROBOT=1, QUOVLA_BIN.
+# the script), PRESET (pi05), SKIP_LEROBOT=1, QUOVLA_BIN, PYTHON (python3: the one with
+# PyTorch), WHEELS (bench/gpu/wheels; `none` installs nothing, where LeRobot is installed).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 
@@ -31,6 +32,7 @@ steps=${STEPS:-20}
 warmup=${WARMUP:-2}
 device=${DEVICE:-cuda:0}
 preset=${PRESET:-pi05}
+py=${PYTHON:-python3}
 mkdir -p "$out"
 work=$(mktemp -d "${TMPDIR:-/tmp}/quovla-gpu.XXXXXX")
 trap 'rm -rf "$work"' EXIT
@@ -43,7 +45,7 @@ if [ "$device" != cpu ]; then
     # cudarc links cuBLAS, cuBLASLt, cuRAND and NVRTC by name (candle's `dynamic-linking`); on
     # the GPU machine they are the nvidia-* wheels of the image's PyTorch, and libcuda is the
     # driver's.
-    nvlibs=$(python3 - <<'EOF'
+    nvlibs=$("$py" - <<'EOF'
 import glob, os, site
 dirs = set()
 for sp in site.getsitepackages():
@@ -121,9 +123,10 @@ with_gpu_peak quovla "$bin" train --config "$work/train.toml" --device "$device"
 
 lerobot_json='null'
 if [ "${SKIP_LEROBOT:-0}" != 1 ]; then
-    if [ -d "$here/wheels" ]; then
-        python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-            --target "$work/site" "$here"/wheels/*.whl >&2
+    wheels=${WHEELS:-$here/wheels}
+    if [ "$wheels" != none ]; then
+        "$py" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+            --target "$work/site" "$wheels"/*.whl >&2
         export PYTHONPATH="$work/site${PYTHONPATH:+:$PYTHONPATH}"
     fi
     lerobot_device=cuda
@@ -131,7 +134,7 @@ if [ "${SKIP_LEROBOT:-0}" != 1 ]; then
     small=()
     [ "$preset" = pi05 ] || small=(--small)
     log "LeRobot PI05: batch $batch, $warmup + $steps steps on $lerobot_device, bfloat16, gradient checkpointing"
-    with_gpu_peak lerobot python3 "$here/lerobot_pi05_steps.py" --device "$lerobot_device" \
+    with_gpu_peak lerobot "$py" "$here/lerobot_pi05_steps.py" --device "$lerobot_device" \
         --batch "$batch" --steps "$steps" --warmup "$warmup" "${small[@]}" \
         >"$work/lerobot.json"
     lerobot_json=$(tail -1 "$work/lerobot.json")
