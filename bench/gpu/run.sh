@@ -140,11 +140,12 @@ if [ "${SKIP_LEROBOT:-0}" != 1 ]; then
     lerobot_json=$(tail -1 "$work/lerobot.json")
 fi
 
-python3 - "$work" "$batch" "$warmup" "$lerobot_json" >"$out/gpu_bench.json" <<'EOF'
+python3 - "$work" "$batch" "$warmup" "$lerobot_json" "$preset" "$device" >"$out/gpu_bench.json" <<'EOF'
 import json, sys
 from pathlib import Path
 
 work, batch, warmup, lerobot = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), json.loads(sys.argv[4])
+preset, device = sys.argv[5], sys.argv[6]
 summary = json.loads((work / "quovla_summary.json").read_text())
 steps = [json.loads(l) for l in (work / "run" / "metrics.jsonl").read_text().splitlines() if '"step"' in l]
 timed = [s for s in steps if s["step"] > warmup]
@@ -168,7 +169,9 @@ quovla = {
     "loss_first": steps[0]["loss"],
     "loss_last": steps[-1]["loss"],
 }
-result = {"batch": batch, "warmup": warmup, "quovla": quovla, "lerobot": lerobot}
+result = {"preset": preset, "device": device, "batch": batch, "warmup": warmup, "quovla": quovla, "lerobot": lerobot}
+if preset != "pi05":
+    result["note"] = "quovla's tiny preset beside LeRobot's reduced PI05: a check of this script, not a comparison"
 if lerobot:
     lerobot["peak_gpu_mib"] = float((work / "peak.lerobot").read_text())
     result["samples_per_s_ratio"] = quovla["samples_per_s"] / lerobot["samples_per_s"]
