@@ -481,7 +481,7 @@ impl QuoVla {
                 eps,
             )?)
         };
-        let h = ln(&x, "layer_norm1")?;
+        let h = ln(x, "layer_norm1")?;
         let q = ops::split_heads(
             &self.lin(&h, &format!("{l}.self_attn.q_proj"), true)?,
             v.heads,
