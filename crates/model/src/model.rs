@@ -885,11 +885,7 @@ impl QuoVla {
                             "a quotient layer gives keys, values and its error".into(),
                         )
                     })?;
-                    error += layer_error
-                        .to_vec1::<f32>()?
-                        .first()
-                        .copied()
-                        .unwrap_or(0.0);
+                    error += ops::scalar(&layer_error.reshape(())?)?;
                     kv.push((k, v));
                 }
                 error /= e.layers.max(1) as f32;

@@ -17,7 +17,7 @@
 //! added into the step's store, so a parameter or leaf reached by several passes gets their
 //! sum. A layer's recomputation is the same computation on the same values, so its outputs
 //! and gradients are the first pass's; sums over several passes can differ from one pass's
-//! in the order of their additions (the model's `recompute` test states the bound).
+//! in the order of their additions (the model's `execution` test states the bound).
 
 use std::collections::HashSet;
 

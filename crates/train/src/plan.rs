@@ -341,23 +341,23 @@ pub fn probe_activations(
         c.vocab = c.vocab.min(1024);
         c
     };
+    let probe =
+        |cut: &ModelConfig, b: usize| probe_step(cut, shape, objective, vlm_frozen, execution, b);
     // A first pass at the largest probe's size grows the matrix products' per-thread scratch
     // buffers, which then stay: measured inside a probe they would count as activations.
-    probe_step(&cut(2, 2), shape, objective, (vlm_frozen, execution), 2)?;
-    let base_1 = probe_step(&cut(1, 1), shape, objective, (vlm_frozen, execution), 1)?;
-    let base_2 = probe_step(&cut(1, 1), shape, objective, (vlm_frozen, execution), 2)?;
+    probe(&cut(2, 2), 2)?;
+    let base_1 = probe(&cut(1, 1), 1)?;
+    let base_2 = probe(&cut(1, 1), 2)?;
     let per_sample = base_2.saturating_sub(base_1);
     let fixed = base_1.saturating_sub(per_sample);
     // Per extra layer, per sample (measured at batch 2).
     let vision_layer = if model.vision.layers > 1 && shape.cameras > 0 {
-        probe_step(&cut(2, 1), shape, objective, (vlm_frozen, execution), 2)?.saturating_sub(base_2)
-            / 2
+        probe(&cut(2, 1), 2)?.saturating_sub(base_2) / 2
     } else {
         0
     };
     let layer = if model.vlm.layers > 1 {
-        probe_step(&cut(1, 2), shape, objective, (vlm_frozen, execution), 2)?.saturating_sub(base_2)
-            / 2
+        probe(&cut(1, 2), 2)?.saturating_sub(base_2) / 2
     } else {
         0
     };
@@ -375,7 +375,8 @@ fn probe_step(
     model: &ModelConfig,
     shape: ProbeShape,
     objective: &ObjectiveConfig,
-    (vlm_frozen, execution): (bool, Execution),
+    vlm_frozen: bool,
+    execution: Execution,
     b: usize,
 ) -> Result<u64> {
     let device = Device::Cpu;

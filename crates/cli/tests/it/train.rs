@@ -63,16 +63,7 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
     quovla_ok(&["train", "--config", &s(&split), "--quiet", "--resume"]);
     assert_same_checkpoint(root, "straight", "split", "step-000004");
     // The per-step losses agree too (timings aside).
-    let losses = |run: &str| -> Vec<(u64, f64)> {
-        std::fs::read_to_string(root.join(run).join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .filter_map(|l| {
-                let v: serde_json::Value = serde_json::from_str(l).unwrap();
-                Some((v.get("step")?.as_u64()?, v.get("loss")?.as_f64()?))
-            })
-            .collect()
-    };
+    let losses = |run: &str| step_losses(&root.join(run));
     assert_eq!(losses("straight"), losses("split"));
     assert_eq!(losses("straight").len(), 4);
 
@@ -133,6 +124,18 @@ fn a_resumed_run_equals_an_uninterrupted_one_and_sampling_works() {
 }
 
 /// The model weights of checkpoint `step` of the run at `run`.
+/// `(step, loss)` of every training step a run logged in its `metrics.jsonl`.
+fn step_losses(run: &Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            Some((v.get("step")?.as_u64()?, v.get("loss")?.as_f64()?))
+        })
+        .collect()
+}
+
 fn checkpoint_weights(
     run: &Path,
     step: &str,
@@ -651,18 +654,9 @@ fn the_memory_plan_is_within_15_percent_of_the_measured_peak() {
     }
     // Checkpointing: the same steps (losses bit for bit), a lower peak (observed 1823 → 967
     // MiB).
-    let losses = |run: &str| std::fs::read_to_string(root.join(run).join("metrics.jsonl")).unwrap();
-    let loss_lines = |run: &str| -> Vec<String> {
-        losses(run)
-            .lines()
-            .filter_map(|l| {
-                let v: serde_json::Value = serde_json::from_str(l).ok()?;
-                Some(format!("{} {}", v.get("step")?, v.get("loss")?))
-            })
-            .collect()
-    };
-    assert_eq!(loss_lines("mid"), loss_lines("mid-checkpointed"));
-    assert_eq!(loss_lines("mid").len(), 2);
+    let mid = step_losses(&root.join("mid"));
+    assert_eq!(mid, step_losses(&root.join("mid-checkpointed")));
+    assert_eq!(mid.len(), 2);
     let (plain, checkpointed) = (peaks["mid"], peaks["mid-checkpointed"]);
     eprintln!(
         "checkpointing: peak {:.1} → {:.1} MiB",
@@ -764,13 +758,9 @@ fn a_bf16_run_tracks_the_f32_run_over_200_steps() {
             .replace("[validation]\nevery = 100", "[validation]\nevery = 0");
         std::fs::write(&cfg, text).unwrap();
         quovla_ok(&["train", "--config", &s(&cfg), "--quiet"]);
-        std::fs::read_to_string(root.join(run).join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .filter_map(|l| {
-                let v: serde_json::Value = serde_json::from_str(l).ok()?;
-                v.get("loss")?.as_f64()
-            })
+        step_losses(&root.join(run))
+            .into_iter()
+            .map(|(_, loss)| loss)
             .collect::<Vec<f64>>()
     };
     let f32_losses = long("f32", "");
